@@ -1,0 +1,45 @@
+# One entry point for set-up, the main job and the tests. Every target creates the local
+# virtual environment (.venv) on first use, so a fresh machine needs only Python 3.11 and make.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+OUT ?= runs
+
+.PHONY: demo test test-slow test-all lint format reproduce clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+## The main job: a batched evaluation sweep of 4096 random scenarios on the default robot and gains.
+demo: $(STAMP)
+	$(BIN)/jaxmobman sweep --n 4096 --seed 0 --out $(OUT)/demo
+
+## The paper's figures (speed set-point filtering, planar view) in $(OUT)/reproduce.
+reproduce: $(STAMP)
+	$(BIN)/jaxmobman reproduce --out $(OUT)/reproduce
+
+## Lint and the default test suite (what CI runs).
+test: $(STAMP) lint
+	$(BIN)/pytest -q -m "not slow"
+
+## The slow cases only.
+test-slow: $(STAMP)
+	$(BIN)/pytest -q -m slow
+
+test-all: $(STAMP) lint
+	$(BIN)/pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache

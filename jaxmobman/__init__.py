@@ -1,0 +1,58 @@
+"""jaxmobman: a differentiable batch simulator of a wheeled mobile manipulator under the reactive,
+redundancy-based controller of Padois, Fourquet & Chiron (IFAC SYROCO 2006).
+
+Data flow: robot + scenario -> controller -> plant -> rollout -> metrics -> loss -> optimizer.
+"""
+
+from jaxmobman.arbitration import ArbitrationState
+from jaxmobman.control import ControllerState, ControlOutput, Gains, PaperController, alpha_scale
+from jaxmobman.kinematics import end_effector, input_matrix, jacobian, jacobian_bar, manipulability, weighted_pinv
+from jaxmobman.plant import KinematicPlant, PlantOutput, PlantState
+from jaxmobman.potentials import CONSTRAINTS
+from jaxmobman.robot import Robot
+from jaxmobman.rollout import Trajectory, batch_rollout, map_chunks, rollout
+from jaxmobman.scenario import (
+    GeneratorConfig,
+    Scenario,
+    ScenarioError,
+    load_scenarios,
+    paper_scenario,
+    random_scenarios,
+    save_scenarios,
+    validate_scenarios,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CONSTRAINTS",
+    "ArbitrationState",
+    "ControlOutput",
+    "ControllerState",
+    "Gains",
+    "GeneratorConfig",
+    "KinematicPlant",
+    "PaperController",
+    "PlantOutput",
+    "PlantState",
+    "Robot",
+    "Scenario",
+    "ScenarioError",
+    "Trajectory",
+    "__version__",
+    "alpha_scale",
+    "batch_rollout",
+    "end_effector",
+    "input_matrix",
+    "jacobian",
+    "jacobian_bar",
+    "load_scenarios",
+    "manipulability",
+    "map_chunks",
+    "paper_scenario",
+    "random_scenarios",
+    "rollout",
+    "save_scenarios",
+    "validate_scenarios",
+    "weighted_pinv",
+]

@@ -1,0 +1,160 @@
+"""Small shared helpers: pytree dataclasses, boundary validation, safe math.
+
+Nothing here knows about robots; every other module may import it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# --------------------------------------------------------------------------------------------------
+# Pytree dataclasses
+# --------------------------------------------------------------------------------------------------
+
+
+def static_field(default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:
+    """A dataclass field that is part of the treedef (hashable configuration), not a leaf."""
+    metadata = dict(kwargs.pop("metadata", {}), static=True)
+    return dataclasses.field(default=default, metadata=metadata, **kwargs)
+
+
+def pytree_dataclass(cls: type) -> type:
+    """Make ``cls`` a frozen dataclass registered as a JAX pytree.
+
+    Fields are leaves unless declared with :func:`static_field`. Unflattening bypasses
+    ``__init__``/``__post_init__``, so validation in ``__post_init__`` runs only when a user
+    builds the object, never on the tracers or placeholders JAX puts in its leaves.
+    """
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    fields = dataclasses.fields(cls)
+    leaf_names = tuple(f.name for f in fields if not f.metadata.get("static"))
+    static_names = tuple(f.name for f in fields if f.metadata.get("static"))
+
+    def flatten_with_keys(obj):
+        children = [(jax.tree_util.GetAttrKey(n), getattr(obj, n)) for n in leaf_names]
+        return children, tuple(getattr(obj, n) for n in static_names)
+
+    def unflatten(aux, leaves):
+        obj = object.__new__(cls)
+        for name, value in zip(leaf_names, leaves):
+            object.__setattr__(obj, name, value)
+        for name, value in zip(static_names, aux):
+            object.__setattr__(obj, name, value)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten)
+
+    def replace(self, **changes):
+        """A copy with some fields changed (validated like a new object)."""
+        return dataclasses.replace(self, **changes)
+
+    cls.replace = replace
+    return cls
+
+
+# --------------------------------------------------------------------------------------------------
+# Validation at the Python boundary
+# --------------------------------------------------------------------------------------------------
+
+
+def float_dtype():
+    """The default float dtype: float32, or float64 when ``jax_enable_x64`` is on."""
+    return jnp.zeros(()).dtype if jax.config.read("jax_enable_x64") else jnp.float32
+
+
+def is_concrete(x: Any) -> bool:
+    """True for Python numbers and NumPy/JAX arrays whose values are known (not tracers)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def as_float_array(owner: str, name: str, value: Any, shape: tuple[int, ...]) -> Any:
+    """Convert ``value`` to a float array of ``shape``, raising a ValueError naming the field.
+
+    Tracers pass through unchanged (shape checked) so objects can be rebuilt under ``jit``.
+    """
+    if not is_concrete(value):
+        if tuple(value.shape) != shape:
+            raise ValueError(f"{owner}.{name}: expected shape {shape}, got {tuple(value.shape)}")
+        return value
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{owner}.{name}: expected a float array of shape {shape}, got {value!r}") from exc
+    if arr.shape != shape:
+        if arr.ndim == 0 and shape != ():
+            arr = np.full(shape, float(arr))
+        else:
+            raise ValueError(f"{owner}.{name}: expected shape {shape}, got shape {arr.shape} ({value!r})")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{owner}.{name}: expected finite values, got {arr.tolist()}")
+    return jnp.asarray(arr, dtype=float_dtype())
+
+
+def require(owner: str, name: str, value: Any, ok: bool, expected: str) -> None:
+    """Raise ``ValueError('<owner>.<name> = <value>: expected <expected>')`` unless ``ok``."""
+    if not ok:
+        shown = np.asarray(value).tolist() if is_concrete(value) else value
+        raise ValueError(f"{owner}.{name} = {shown}: expected {expected}")
+
+
+def check_positive(owner: str, name: str, value: Any) -> None:
+    """All entries of a concrete field are > 0."""
+    if is_concrete(value):
+        require(owner, name, value, bool(np.all(np.asarray(value) > 0)), "every entry > 0")
+
+
+# --------------------------------------------------------------------------------------------------
+# Safe math: finite values and finite gradients at singular points
+# --------------------------------------------------------------------------------------------------
+
+
+def safe_sqrt(x: jax.Array, tiny: float = 1e-12) -> jax.Array:
+    """sqrt(x) for x >= 0 whose gradient stays finite at 0 (it is 0 there)."""
+    positive = x > tiny
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def safe_norm(v: jax.Array, axis: int = -1, tiny: float = 1e-12) -> jax.Array:
+    """Euclidean norm along ``axis`` with a finite (zero) gradient at the origin."""
+    return safe_sqrt(jnp.sum(v * v, axis=axis), tiny)
+
+
+def safe_div(num: jax.Array, den: jax.Array, tiny: float = 1e-12) -> jax.Array:
+    """num / den, 0 where |den| <= tiny, with finite gradients everywhere."""
+    ok = jnp.abs(den) > tiny
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def perp(v: jax.Array) -> jax.Array:
+    """Rotate a planar vector (..., 2) by +90 degrees: (x, y) -> (-y, x)."""
+    return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Files
+# --------------------------------------------------------------------------------------------------
+
+
+def atomic_write(path: Path, write) -> None:
+    """Call ``write(file)`` on a temporary file beside ``path``, then rename it over ``path``.
+
+    A crash mid-write leaves the old file (or none), never a truncated one.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,97 @@
+r"""Arbitration between secondary constraints and the :math:`\beta^3` transitions (paper section 3).
+
+Each constraint *wants* to be active when its indicator falls below its activation threshold and
+stops wanting it only once the indicator rises above its (larger) deactivation threshold: the
+hysteresis keeps the choice from chattering. Exactly one constraint is active at every step: the
+wanting constraint of highest priority, and the manipulability constraint when no other wants it
+(as in the paper's simulation). On every switch the potential moves from the old to the new one
+over the transition time :math:`t_{tf} - t_{ti}`:
+
+.. math::
+   \beta(t) = \mathrm{clip}\left(\frac{t - t_{ti}}{t_{tf} - t_{ti}}, 0, 1\right),\qquad
+   \mathcal P(t) = \mathcal P_{new}\,\beta^3 + \mathcal P_{old}\,(1 - \beta^3).
+
+A switch during a transition takes the current blend as :math:`\mathcal P_{old}`, so the blend
+weights (and P) stay continuous whatever the sequence of switches.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxmobman.potentials import MANIPULABILITY, N_CONSTRAINTS
+
+#: Default priority, highest first: obstacle, then the joint limits, then manipulability.
+DEFAULT_PRIORITY = (0, 1, 2, 3)
+
+
+class ArbitrationState(NamedTuple):
+    """Arbitration memory between control steps."""
+
+    wanting: jax.Array  # (C,) bool, hysteresis flag of each constraint
+    active: jax.Array  # () int32, index of the active constraint
+    blend_from: jax.Array  # (C,) weights of P_old, the blend in force when the transition began
+    beta: jax.Array  # () transition progress beta in [0, 1] at this step
+
+
+def init(dtype=jnp.float32) -> ArbitrationState:
+    """Manipulability active, no transition under way."""
+    one_hot = jax.nn.one_hot(MANIPULABILITY, N_CONSTRAINTS, dtype=dtype)
+    return ArbitrationState(
+        wanting=one_hot > 0,
+        active=jnp.asarray(MANIPULABILITY, jnp.int32),
+        blend_from=one_hot,
+        beta=jnp.ones((), dtype),
+    )
+
+
+def hysteresis(wanting: jax.Array, indicator: jax.Array, on: jax.Array, off: jax.Array) -> jax.Array:
+    """Update the wanting flags (C,): switch on below ``on``, off above ``off`` (``on <= off``)."""
+    return jnp.where(wanting, indicator < off, indicator < on)
+
+
+def select(wanting: jax.Array, priority: tuple[int, ...] = DEFAULT_PRIORITY) -> jax.Array:
+    """Index of the highest-priority wanting constraint; manipulability if none wants."""
+    chosen = jnp.asarray(MANIPULABILITY, jnp.int32)
+    for index in reversed(priority):
+        chosen = jnp.where(wanting[index], jnp.int32(index), chosen)
+    return chosen
+
+
+def blend_weights(state: ArbitrationState) -> jax.Array:
+    r"""Weights (C,) of each potential in :math:`\mathcal P(t)`: :math:`\beta^3 e_{new} + (1-\beta^3) w_{old}`."""
+    b3 = state.beta**3
+    one_hot = jax.nn.one_hot(state.active, N_CONSTRAINTS, dtype=state.blend_from.dtype)
+    return b3 * one_hot + (1.0 - b3) * state.blend_from
+
+
+def step(
+    state: ArbitrationState,
+    indicator: jax.Array,
+    on: jax.Array,
+    off: jax.Array,
+    dt: float,
+    transition_time: jax.Array,
+    priority: tuple[int, ...] = DEFAULT_PRIORITY,
+) -> ArbitrationState:
+    """One arbitration step: hysteresis, priority selection, transition bookkeeping.
+
+    Args:
+      state: the previous step's arbitration state.
+      indicator: (C,) indicators at this step (low is dangerous).
+      on, off: (C,) activation and deactivation thresholds.
+      dt: control period [s].
+      transition_time: () duration of a transition [s].
+      priority: constraint indices, highest priority first (static).
+    """
+    wanting = hysteresis(state.wanting, indicator, on, off).at[MANIPULABILITY].set(True)
+    candidate = select(wanting, priority)
+    switched = candidate != state.active
+    advanced = jnp.minimum(state.beta + dt / transition_time, 1.0)
+    # On a switch, beta restarts at 0, so this step's P equals the previous blend exactly.
+    blend_from = jnp.where(switched, blend_weights(state._replace(beta=advanced)), state.blend_from)
+    beta = jnp.where(switched, jnp.zeros_like(state.beta), advanced)
+    return ArbitrationState(wanting, candidate, blend_from, beta)

@@ -1,0 +1,171 @@
+"""From trajectories to numbers: per-scenario metrics and batch summaries with 95 % intervals.
+
+A scenario **succeeds** when, over the whole run:
+
+- the platform never touches an obstacle (clearance > 0 at every step);
+- no arm joint leaves its limits;
+- no command sent to an actuator exceeds its rated speed (``max |u_i| / u_max_i <= 1``, with a
+  relative slack of 1e-5 for float rounding);
+- the end-effector tracking error ``|xi*_f - xi|`` against the filtered set-point stays below
+  :data:`TRACKING_TOLERANCE` (5 cm).
+
+Acceleration-limit violations (commands changing faster than ``u_dot_max``) are measured and
+reported, but are not part of success: the paper bounds them through the set-point filter and
+the beta^3 transitions, not by a hard guarantee.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmobman.potentials import CONSTRAINTS, N_CONSTRAINTS
+from jaxmobman.robot import Robot
+from jaxmobman.rollout import Trajectory
+
+#: Largest tolerated end-effector tracking error [m] for a scenario to succeed.
+TRACKING_TOLERANCE = 0.05
+#: Relative slack on rated limits, for float rounding.
+LIMIT_SLACK = 1e-5
+
+
+class Metrics(NamedTuple):
+    """Per-scenario metrics (scalars; (C,) for ``active_fraction``)."""
+
+    success: jax.Array  # bool
+    collision: jax.Array  # bool, clearance <= 0 at some step
+    min_clearance: jax.Array  # [m] smallest platform clearance over the run
+    joint_limit_violation: jax.Array  # bool
+    max_joint_excess: jax.Array  # [rad] largest excursion beyond a joint limit (0 if none)
+    actuator_limit_violation: jax.Array  # bool, a sent command above its rated speed
+    max_abs_u_ratio: jax.Array  # max over steps and inputs of |u_i| / u_max_i (sent commands)
+    max_u_ratio_raw: jax.Array  # the same before the controller's last guard
+    guard_fraction: jax.Array  # share of steps where the last guard had to scale u down
+    accel_violation: jax.Array  # bool, a command changed faster than u_dot_max
+    max_accel_ratio: jax.Array  # max |du_i/dt| / u_dot_max_i of the sent commands
+    torque_saturation_fraction: jax.Array  # share of steps where an actuator hit its torque limit
+    tracking_rmse: jax.Array  # [m] RMS of |xi*_f - xi|
+    tracking_max: jax.Array  # [m] max of |xi*_f - xi|
+    tracking_failure: jax.Array  # bool, tracking_max >= TRACKING_TOLERANCE
+    active_fraction: jax.Array  # (C,) share of steps each constraint was active
+    alpha_mean: jax.Array  # mean redundancy scaling alpha
+    speed_ratio: jax.Array  # sum |xi_dot*_f| / sum |xi_dot*| (1 when the operator never moves)
+
+
+def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
+    """Metrics of one trajectory (a single-scenario function: vmap it for batches)."""
+    clearance = traj.clearance
+    min_clearance = jnp.min(clearance)
+    lo, hi = robot.joint_limits[None, :, 0], robot.joint_limits[None, :, 1]  # (1, 2)
+    qb = traj.q[:, 0:2]
+    excess = jnp.max(jnp.maximum(jnp.maximum(lo - qb, qb - hi), 0.0))
+    u_ratio = jnp.max(jnp.abs(traj.u_cmd) / robot.u_max[None])
+    accel = jnp.abs(jnp.diff(traj.u_cmd, axis=0)) / dt / robot.u_dot_max[None]
+    max_accel = jnp.max(accel, initial=0.0)
+    err = jnp.linalg.norm(traj.xi_ref - traj.xi, axis=-1)
+    tracking_max = jnp.max(err)
+    raw_speed = jnp.sum(jnp.linalg.norm(traj.xi_dot_raw, axis=-1))
+    filt_speed = jnp.sum(jnp.linalg.norm(traj.xi_dot_f, axis=-1))
+    speed_ratio = jnp.where(raw_speed > 0, filt_speed / jnp.where(raw_speed > 0, raw_speed, 1.0), 1.0)
+    collision = min_clearance <= 0.0
+    jl = excess > 0.0
+    act = u_ratio > 1.0 + LIMIT_SLACK
+    track_fail = tracking_max >= TRACKING_TOLERANCE
+    active_fraction = jnp.mean(jax.nn.one_hot(traj.active, N_CONSTRAINTS, dtype=clearance.dtype), axis=0)
+    return Metrics(
+        success=~(collision | jl | act | track_fail),
+        collision=collision,
+        min_clearance=min_clearance,
+        joint_limit_violation=jl,
+        max_joint_excess=excess,
+        actuator_limit_violation=act,
+        max_abs_u_ratio=u_ratio,
+        max_u_ratio_raw=jnp.max(traj.u_ratio_raw),
+        guard_fraction=jnp.mean(traj.u_ratio_raw > 1.0 + LIMIT_SLACK),
+        accel_violation=max_accel > 1.0 + LIMIT_SLACK,
+        max_accel_ratio=max_accel,
+        torque_saturation_fraction=jnp.mean(traj.saturated),
+        tracking_rmse=jnp.sqrt(jnp.mean(err**2)),
+        tracking_max=tracking_max,
+        tracking_failure=track_fail,
+        active_fraction=active_fraction,
+        alpha_mean=jnp.mean(traj.alpha),
+        speed_ratio=speed_ratio,
+    )
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion (well behaved at 0 and n)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+#: The rates of a summary: name -> per-scenario boolean metric.
+RATES = {
+    "success": "success",
+    "collision": "collision",
+    "joint_limit_violation": "joint_limit_violation",
+    "actuator_limit_violation": "actuator_limit_violation",
+    "accel_violation": "accel_violation",
+    "tracking_failure": "tracking_failure",
+}
+
+
+def summarize(metrics: Metrics | dict) -> dict:
+    """Batch summary of per-scenario metrics (NumPy arrays with a leading N axis).
+
+    Every rate comes with its 95 % Wilson interval (``<name>_rate``, ``<name>_ci95``).
+    """
+    m = {k: np.asarray(v) for k, v in (metrics._asdict() if hasattr(metrics, "_asdict") else metrics).items()}
+    n = int(m["success"].shape[0])
+    out: dict = {"n": n}
+    for name, field in RATES.items():
+        k = int(np.sum(m[field]))
+        out[f"{name}_rate"] = k / n
+        out[f"{name}_ci95"] = list(wilson_interval(k, n))
+    out["max_abs_u_ratio"] = float(np.max(m["max_abs_u_ratio"]))
+    out["max_u_ratio_raw"] = float(np.max(m["max_u_ratio_raw"]))
+    out["guard_fraction_mean"] = float(np.mean(m["guard_fraction"]))
+    out["max_accel_ratio_p95"] = float(np.percentile(m["max_accel_ratio"], 95))
+    out["torque_saturation_fraction_mean"] = float(np.mean(m["torque_saturation_fraction"]))
+    out["tracking_rmse_mean"] = float(np.mean(m["tracking_rmse"]))
+    out["tracking_rmse_p95"] = float(np.percentile(m["tracking_rmse"], 95))
+    out["tracking_max_p95"] = float(np.percentile(m["tracking_max"], 95))
+    out["min_clearance_p05"] = float(np.percentile(m["min_clearance"], 5))
+    out["min_clearance_min"] = float(np.min(m["min_clearance"]))
+    out["alpha_mean"] = float(np.mean(m["alpha_mean"]))
+    out["speed_ratio_mean"] = float(np.mean(m["speed_ratio"]))
+    frac = np.mean(m["active_fraction"], axis=0)
+    out["active_fraction"] = {name: float(f) for name, f in zip(CONSTRAINTS, frac)}
+    out["tracking_tolerance_m"] = TRACKING_TOLERANCE
+    return out
+
+
+def format_summary(summary: dict) -> str:
+    """A short human-readable table of a summary."""
+    lines = [f"{'metric':<30} {'value':>10}   95% interval"]
+    for name in RATES:
+        lo, hi = summary[f"{name}_ci95"]
+        lines.append(f"{name + ' rate':<30} {summary[f'{name}_rate']:>10.4f}   [{lo:.4f}, {hi:.4f}]")
+    for key, unit in (
+        ("max_abs_u_ratio", ""),
+        ("guard_fraction_mean", ""),
+        ("tracking_rmse_mean", "m"),
+        ("tracking_rmse_p95", "m"),
+        ("min_clearance_p05", "m"),
+        ("alpha_mean", ""),
+        ("speed_ratio_mean", ""),
+    ):
+        lines.append(f"{key:<30} {summary[key]:>10.4f}   {unit}")
+    act = ", ".join(f"{k} {v:.2f}" for k, v in summary["active_fraction"].items())
+    lines.append(f"{'active fraction':<30} {act}")
+    return "\n".join(lines)

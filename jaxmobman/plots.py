@@ -1,0 +1,155 @@
+"""Paper-style figures (matplotlib, headless-safe): the speed set-point figure (paper Fig. 4) and
+the planar view of the mission (paper Fig. 5), from a :class:`~jaxmobman.rollout.Trajectory`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from jaxmobman.potentials import CONSTRAINTS, OBSTACLE
+
+_COLOURS = {
+    "obstacle": "tab:green",
+    "joint_limit_qb1": "tab:orange",
+    "joint_limit_qb2": "tab:purple",
+    "manipulability": "0.85",
+}
+
+
+def active_spans(active: np.ndarray, index: int) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]`` step ranges where constraint ``index`` is active."""
+    on = np.concatenate([[False], np.asarray(active) == index, [False]])
+    edges = np.flatnonzero(np.diff(on.astype(np.int8)))
+    return list(zip(edges[0::2].tolist(), edges[1::2].tolist()))
+
+
+def speed_setpoint_figure(traj, dt: float, path: str | Path | None = None):
+    """Paper Fig. 4: commanded vs filtered operational speed norm, obstacle-avoidance spans shaded,
+    and the components of :math:`e_f = \\dot\\xi^* - \\dot\\xi^*_f`."""
+    t = np.arange(np.asarray(traj.active).shape[0]) * dt
+    raw = np.linalg.norm(np.asarray(traj.xi_dot_raw), axis=1)
+    filt = np.linalg.norm(np.asarray(traj.xi_dot_f), axis=1)
+    e_f = np.asarray(traj.xi_dot_raw) - np.asarray(traj.xi_dot_f)
+    fig, (ax1, ax2, ax3) = plt.subplots(
+        3, 1, figsize=(10, 7.5), sharex=True, gridspec_kw={"height_ratios": [3, 2, 1.2]}
+    )
+    spans = active_spans(np.asarray(traj.active), OBSTACLE)
+    for ax in (ax1, ax2):
+        for k, (a, b) in enumerate(spans):
+            ax.axvspan(
+                a * dt,
+                b * dt,
+                color="tab:green",
+                alpha=0.15,
+                lw=0,
+                label="obstacle avoidance active" if (k == 0 and ax is ax1) else None,
+            )
+    ax1.plot(t, raw, color="tab:blue", lw=1.2, label=r"$\|\dot\xi^*\|$ joystick set-point")
+    ax1.plot(t, filt, color="tab:red", lw=1.2, label=r"$\|\dot\xi^*_f\|$ filtered set-point")
+    ax1.set_ylabel("operational speed [m/s]")
+    ax1.legend(loc="upper right", fontsize=8)
+    ax1.set_title(f"Speed set-point filtering ({len(spans)} obstacle-avoidance spans)")
+    ax2.plot(t, e_f[:, 0], lw=1.0, label=r"$e_{f,x}$")
+    ax2.plot(t, e_f[:, 1], lw=1.0, label=r"$e_{f,y}$")
+    ax2.axhline(0, color="k", lw=0.5)
+    ax2.set_ylabel(r"$e_f=\dot\xi^*-\dot\xi^*_f$ [m/s]")
+    ax2.legend(loc="upper right", fontsize=8)
+    ax3.plot(t, np.asarray(traj.alpha), color="k", lw=1.0, label=r"$\alpha$")
+    ax3.plot(t, np.asarray(traj.k_f), color="tab:red", lw=1.0, label=r"$K_f$")
+    ax3.set_ylabel("scaling")
+    ax3.set_xlabel("time [s]")
+    ax3.legend(loc="lower right", fontsize=8, ncol=2)
+    ax3.set_ylim(-0.05, 1.1 * max(1.0, float(np.max(np.asarray(traj.alpha)))))
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def planar_view_figure(
+    traj,
+    obstacles,
+    mask=None,
+    robot=None,
+    path: str | Path | None = None,
+    grid: float = 0.5,
+    snapshots: int = 8,
+    ax=None,
+    title: str | None = None,
+):
+    """Paper Fig. 5: end-effector path (blue), platform path (red), obstacles (green points) on a
+    ``grid`` [m] grid, with a few snapshots of the platform disc and the arm."""
+    q = np.asarray(traj.q)
+    xi = np.asarray(traj.xi)
+    obstacles = np.asarray(obstacles)
+    mask = np.ones(len(obstacles), bool) if mask is None else np.asarray(mask)
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(9, 8))
+    else:
+        fig = ax.figure
+    ax.plot(xi[:, 0], xi[:, 1], color="tab:blue", lw=1.3, label="end-effector path")
+    ax.plot(q[:, 2], q[:, 3], color="tab:red", lw=1.3, label="platform path (O_p)")
+    ax.scatter(obstacles[mask, 0], obstacles[mask, 1], color="tab:green", s=30, zorder=5, label="obstacles")
+    if robot is not None and snapshots:
+        from jaxmobman.kinematics import _arm_vectors  # local: plotting only
+
+        radius = float(robot.platform_radius)
+        for i in np.linspace(0, len(q) - 1, snapshots).astype(int):
+            mount, l1, l2, heading = (np.asarray(v) for v in _arm_vectors(robot, q[i]))
+            c = q[i, 2:4]
+            ax.add_patch(plt.Circle(c, radius, fill=False, color="tab:red", alpha=0.35, lw=0.8))
+            ax.plot(
+                [c[0], c[0] + radius * heading[0]],
+                [c[1], c[1] + radius * heading[1]],
+                color="tab:red",
+                alpha=0.5,
+                lw=0.8,
+            )
+            pts = np.array([c, c + mount, c + mount + l1, c + mount + l1 + l2])
+            ax.plot(pts[:, 0], pts[:, 1], color="0.3", alpha=0.6, lw=1.0, marker="o", ms=2)
+    lo = np.minimum(np.min(np.vstack([xi, q[:, 2:4]]), 0), np.min(obstacles[mask], 0) if mask.any() else np.inf)
+    hi = np.maximum(np.max(np.vstack([xi, q[:, 2:4]]), 0), np.max(obstacles[mask], 0) if mask.any() else -np.inf)
+    lo, hi = np.floor(lo / grid - 1) * grid, np.ceil(hi / grid + 1) * grid
+    ax.set_xticks(np.arange(lo[0], hi[0] + grid / 2, grid))
+    ax.set_yticks(np.arange(lo[1], hi[1] + grid / 2, grid))
+    ax.tick_params(labelsize=7)
+    for label in ax.get_xticklabels()[1::2] + ax.get_yticklabels()[1::2]:
+        label.set_visible(False)
+    ax.grid(True, lw=0.4, alpha=0.6)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title or f"Planar view of the mission (grid {grid} x {grid} m)")
+    ax.legend(loc="best", fontsize=8)
+    if own:
+        fig.tight_layout()
+        return _finish(fig, path)
+    return fig
+
+
+def constraint_timeline_figure(traj, dt: float, path: str | Path | None = None):
+    """Which constraint is active over time, with the transition progress beta."""
+    active = np.asarray(traj.active)
+    t = np.arange(active.shape[0]) * dt
+    fig, ax = plt.subplots(figsize=(10, 2.8))
+    for i, name in enumerate(CONSTRAINTS):
+        for a, b in active_spans(active, i):
+            ax.axvspan(a * dt, b * dt, color=_COLOURS[name], alpha=0.6, lw=0)
+        ax.plot([], [], color=_COLOURS[name], lw=6, label=name)
+    ax.plot(t, np.asarray(traj.beta), color="k", lw=1.0, label=r"$\beta$")
+    ax.set_xlabel("time [s]")
+    ax.set_ylim(0, 1.05)
+    ax.legend(loc="lower right", fontsize=7, ncol=5)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def _finish(fig, path):
+    if path is not None:
+        fig.savefig(path, dpi=130)
+        plt.close(fig)
+    return fig

@@ -1,0 +1,77 @@
+"""The paper's teleoperation result (section 5, Figs. 4 and 5) on the scripted mission."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from jaxmobman._util import atomic_write
+from jaxmobman.control import Gains, PaperController
+from jaxmobman.metrics import scenario_metrics
+from jaxmobman.plant import KinematicPlant
+from jaxmobman.potentials import CONSTRAINTS, OBSTACLE
+from jaxmobman.robot import Robot
+from jaxmobman.rollout import rollout
+from jaxmobman.scenario import paper_scenario
+
+
+def count_cusps(v: np.ndarray, threshold: float = 0.01) -> int:
+    """Cusps of the platform path: reversals of the platform's forward speed v [m/s].
+
+    A cusp is counted each time v changes sign between two moments where |v| > ``threshold``.
+    """
+    moving = np.asarray(v)[np.abs(v) > threshold]
+    return int(np.sum(np.diff(np.sign(moving)) != 0))
+
+
+def reproduce(out: str | Path, gains: Gains | None = None) -> dict:
+    """Run the scripted mission; write the figures, the trajectory and ``report.json`` to ``out``."""
+    from jaxmobman import plots
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    gains = Gains() if gains is None else gains
+    robot = Robot()
+    scenario = paper_scenario()
+    traj = rollout(KinematicPlant(), PaperController(), robot, gains, scenario)
+    metrics = {k: np.asarray(v).tolist() for k, v in scenario_metrics(robot, traj, scenario.dt)._asdict().items()}
+    traj = type(traj)(*(np.asarray(x) for x in traj))
+    arrays = {k: v for k, v in traj._asdict().items()}
+    arrays.update(
+        obstacles=np.asarray(scenario.obstacles),
+        obstacle_mask=np.asarray(scenario.obstacle_mask),
+        dt=np.asarray(scenario.dt),
+        joystick=np.asarray(scenario.joystick),
+    )
+    atomic_write(out / "trajectory.npz", lambda f: np.savez(f, **arrays))
+    plots.speed_setpoint_figure(traj, scenario.dt, out / "speed_setpoint.png")
+    plots.planar_view_figure(
+        traj, scenario.obstacles, scenario.obstacle_mask, robot=robot, path=out / "planar_view.png"
+    )
+    plots.constraint_timeline_figure(traj, scenario.dt, out / "constraints.png")
+
+    spans = plots.active_spans(traj.active, OBSTACLE)
+    raw = np.linalg.norm(traj.xi_dot_raw, axis=1)
+    filt = np.linalg.norm(traj.xi_dot_f, axis=1)
+    slowed = [bool(np.mean(raw[a:b] - filt[a:b]) > 0.01) for a, b in spans]
+    report = {
+        "duration_s": traj.active.shape[0] * scenario.dt,
+        "obstacles": int(np.sum(np.asarray(scenario.obstacle_mask))),
+        "obstacle_avoidance_spans": len(spans),
+        "spans_s": [[round(a * scenario.dt, 2), round(b * scenario.dt, 2)] for a, b in spans],
+        "spans_with_filtered_speed_below_commanded": int(sum(slowed)),
+        "min_clearance_m": float(np.min(traj.clearance)),
+        "collision": bool(metrics["collision"]),
+        "platform_cusps": count_cusps(traj.u_applied[:, 2]),
+        "max_abs_u_ratio": float(metrics["max_abs_u_ratio"]),
+        "guard_fraction": float(metrics["guard_fraction"]),
+        "tracking_max_m": float(metrics["tracking_max"]),
+        "speed_ratio": float(metrics["speed_ratio"]),
+        "active_fraction": dict(zip(CONSTRAINTS, (float(x) for x in metrics["active_fraction"]))),
+        "success": bool(metrics["success"]),
+        "files": ["speed_setpoint.png", "planar_view.png", "constraints.png", "trajectory.npz", "report.json"],
+    }
+    atomic_write(out / "report.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
+    return report

@@ -1,0 +1,193 @@
+"""Closed-loop rollouts: controller and plant stepped together by ``lax.scan``.
+
+The plant is an argument, so the kinematic plant and the physical (MuJoCo) plants are swapped
+without touching the controller. Every function here is written for one scenario; batches come
+from ``jax.vmap`` (:func:`batch_rollout`) and from :func:`map_chunks`, which runs any
+per-scenario function over a large batch in fixed-size chunks (bounded memory), sharding each
+chunk's scenario axis across the available JAX devices.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterator
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from jaxmobman.control import Gains, PaperController
+from jaxmobman.robot import Robot
+from jaxmobman.scenario import Scenario
+
+
+class Trajectory(NamedTuple):
+    """A closed-loop run, one row per control step (T rows; q and xi are measured at the step's start)."""
+
+    q: jax.Array  # (T, 7) configuration
+    xi: jax.Array  # (T, 2) [m] end-effector position
+    xi_ref: jax.Array  # (T, 2) [m] filtered position set-point xi*_f
+    xi_dot_raw: jax.Array  # (T, 2) [m/s] operator's set-point xi_dot*
+    xi_dot_f: jax.Array  # (T, 2) [m/s] filtered set-point xi_dot*_f
+    u_cmd: jax.Array  # (T, 4) command sent to the actuators
+    u_applied: jax.Array  # (T, 4) inputs realised by the plant at the end of the step
+    u_ratio_raw: jax.Array  # (T,) max_i |u_i|/u_max_i before the last guard
+    alpha: jax.Array  # (T,) redundancy scaling
+    active: jax.Array  # (T,) int32 active constraint
+    beta: jax.Array  # (T,) transition progress
+    potential: jax.Array  # (T,) blended potential P(t)
+    potentials: jax.Array  # (T, C) each constraint's potential
+    indicators: jax.Array  # (T, C) each constraint's indicator (clearance, margins, w)
+    k_f: jax.Array  # (T,) set-point filter gain
+    saturated: jax.Array  # (T,) bool, an actuator hit its torque limit during the step
+
+    @property
+    def clearance(self) -> jax.Array:
+        """(T,) [m] smallest platform clearance to an obstacle."""
+        return self.indicators[..., 0]
+
+
+def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario) -> Trajectory:
+    dt = scenario.dt
+    plant_state = plant.init(robot, scenario.q0)
+    ctrl_state = controller.init(robot, gains, scenario.q0, scenario.obstacles.shape[0])
+
+    def body(carry, xi_dot_cmd):
+        ctrl_state, plant_state = carry
+        q = plant_state.q
+        ctrl_state, out = controller.step(
+            robot, gains, ctrl_state, q, xi_dot_cmd, scenario.obstacles, scenario.obstacle_mask, dt
+        )
+        plant_state, pout = plant.step(robot, plant_state, out.u, dt)
+        row = Trajectory(
+            q=q,
+            xi=out.xi,
+            xi_ref=out.xi_ref,
+            xi_dot_raw=xi_dot_cmd,
+            xi_dot_f=out.xi_dot_f,
+            u_cmd=out.u,
+            u_applied=pout.u_applied,
+            u_ratio_raw=out.u_ratio_raw,
+            alpha=out.alpha,
+            active=out.active,
+            beta=out.beta,
+            potential=out.potential,
+            potentials=out.potentials,
+            indicators=out.indicators,
+            k_f=out.k_f,
+            saturated=pout.saturated,
+        )
+        return (ctrl_state, plant_state), row
+
+    _, traj = jax.lax.scan(body, (ctrl_state, plant_state), scenario.joystick)
+    return traj
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def rollout(plant, controller: PaperController, robot: Robot, gains: Gains, scenario: Scenario) -> Trajectory:
+    """Run one scenario closed loop and return its :class:`Trajectory` (jitted).
+
+    Args:
+      plant: a plant object with ``init(robot, q0)`` and ``step(robot, state, u, dt)`` (static,
+        hashable), e.g. :class:`~jaxmobman.plant.KinematicPlant`.
+      controller: the controller (static), e.g. :class:`~jaxmobman.control.PaperController`.
+      robot, gains: traced parameters; gradients flow into them.
+      scenario: one scenario (no batch axis).
+    """
+    return _rollout(plant, controller, robot, gains, scenario)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def batch_rollout(plant, controller, robot: Robot, gains: Gains, scenarios: Scenario) -> Trajectory:
+    """:func:`rollout` vmapped over a batch of scenarios (leading axis N); same robot and gains."""
+    return jax.vmap(lambda sc: _rollout(plant, controller, robot, gains, sc))(scenarios)
+
+
+# --------------------------------------------------------------------------------------------------
+# Chunked, sharded batches
+# --------------------------------------------------------------------------------------------------
+
+
+def scenario_sharding() -> NamedSharding | None:
+    """A sharding of the leading (scenario) axis over every local JAX device, or None for one device.
+
+    On CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` makes two devices of the two
+    cores; on a GPU host each GPU is a device. Across several hosts, call
+    ``jax.distributed.initialize()`` first on each: ``jax.devices()`` then lists every host's
+    devices, and the same mesh spans them (each host feeding the scenarios of its own devices).
+    """
+    devices = jax.devices()
+    if len(devices) == 1:
+        return None
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("scenario",))
+    return NamedSharding(mesh, PartitionSpec("scenario"))
+
+
+def iter_chunks(n: int, chunk_size: int) -> Iterator[tuple[int, int]]:
+    """``(start, stop)`` of each chunk of ``range(n)``."""
+    for start in range(0, n, chunk_size):
+        yield start, min(start + chunk_size, n)
+
+
+def pad_batch(tree: Any, size: int) -> Any:
+    """Pad every leaf's leading axis to ``size`` by repeating its last row (results are dropped)."""
+
+    def pad(x):
+        x = jnp.asarray(x)
+        missing = size - x.shape[0]
+        if missing <= 0:
+            return x
+        return jnp.concatenate([x, jnp.repeat(x[-1:], missing, axis=0)], axis=0)
+
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def chunk_runner(fn: Callable, chunk_size: int) -> Callable:
+    """Jit ``vmap(fn)`` for batches of exactly ``chunk_size`` scenarios, sharded over devices.
+
+    ``fn(scenario) -> pytree`` is a single-scenario function. The chunk size is rounded up to a
+    multiple of the device count. Every chunk has the same shape, so it compiles once.
+    """
+    sharding = scenario_sharding()
+    batched = jax.jit(jax.vmap(fn))
+
+    def run(chunk: Scenario):
+        if sharding is not None:
+            chunk = jax.device_put(chunk, sharding)
+        return batched(chunk)
+
+    return run
+
+
+def map_chunks(fn: Callable, scenarios: Scenario, chunk_size: int = 256, on_chunk: Callable | None = None) -> Any:
+    """Apply the single-scenario ``fn`` to every scenario of a batch, ``chunk_size`` at a time.
+
+    Results are gathered to host NumPy arrays; the last chunk is padded and trimmed, so the result
+    of scenario i does not depend on the chunk size or the device count.
+    ``on_chunk(start, stop, result)`` is called after each chunk (progress, checkpoints).
+    """
+    n = scenarios.batch_size
+    size = _round_chunk(chunk_size)
+    run = chunk_runner(fn, size)
+    parts = []
+    for start, stop in iter_chunks(n, size):
+        chunk = pad_batch(scenarios[start:stop], size)
+        result = trim(run(chunk), stop - start)
+        parts.append(result)
+        if on_chunk is not None:
+            on_chunk(start, stop, result)
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *parts)
+
+
+def trim(tree: Any, n: int) -> Any:
+    """Host NumPy copy of the first ``n`` rows of every leaf (drops a chunk's padding)."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], tree)
+
+
+def _round_chunk(chunk_size: int) -> int:
+    if not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise ValueError(f"chunk_size = {chunk_size!r}: expected an integer >= 1")
+    devices = jax.device_count()
+    return -(-chunk_size // devices) * devices

@@ -1,0 +1,215 @@
+"""Batched evaluation sweeps: many scenarios, chunked, checkpointed, resumable.
+
+A sweep runs the single-scenario function ``metrics(rollout(scenario))`` over N scenarios in
+chunks of fixed size (:func:`jaxmobman.rollout.map_chunks` machinery). Each finished chunk is
+written to ``DIR/chunks/`` atomically, so an interrupted sweep resumed with ``resume=True``
+recomputes only the missing chunks; the final ``metrics.npz`` and ``summary.json`` are written
+atomically once every chunk is there. Scenario i depends only on ``(seed, i)`` (or on row i of
+a scenario file), so the results do not depend on the chunk size or the device count.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxmobman._util import atomic_write
+from jaxmobman.control import Gains, PaperController
+from jaxmobman.metrics import Metrics, format_summary, scenario_metrics, summarize
+from jaxmobman.plant import KinematicPlant
+from jaxmobman.robot import Robot
+from jaxmobman.rollout import _rollout, _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
+from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
+
+TIERS = ("kinematic", "mjx", "mujoco")
+
+
+def make_plant(tier: str):
+    """The plant of a tier name."""
+    if tier == "kinematic":
+        return KinematicPlant()
+    if tier in ("mjx", "mujoco"):
+        raise NotImplementedError(
+            f"tier '{tier}': the MuJoCo dynamics tiers are not available in this version; use --tier kinematic"
+        )
+    raise ValueError(f"tier = {tier!r}: expected one of {TIERS}")
+
+
+@dataclass
+class SweepConfig:
+    """Everything that determines a sweep's results (its hash names a resumable run)."""
+
+    n: int
+    seed: int = 0
+    tier: str = "kinematic"
+    chunk_size: int = 256
+    generator: GeneratorConfig = field(default_factory=GeneratorConfig)
+    scenarios_file: str | None = None
+    scenarios_digest: str | None = None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["generator"] = asdict(self.generator)
+        return d
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def file_digest(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def metrics_function(plant, controller, robot: Robot, gains: Gains, dt: float) -> Callable[[Scenario], Metrics]:
+    """The single-scenario function a sweep maps: scenario -> :class:`Metrics`."""
+
+    def fn(scenario: Scenario) -> Metrics:
+        return scenario_metrics(robot, _rollout(plant, controller, robot, gains, scenario), dt)
+
+    return fn
+
+
+def run_sweep(
+    config: SweepConfig,
+    out: str | Path,
+    gains: Gains | None = None,
+    robot: Robot | None = None,
+    scenarios: Scenario | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Run (or resume) a sweep, writing ``out/summary.json`` and ``out/metrics.npz``.
+
+    Args:
+      config: what to run. Without ``scenarios`` they are drawn from ``config.seed`` and
+        ``config.generator``, chunk by chunk (scenario i from ``fold_in(key, i)``).
+      out: output folder (created).
+      gains, robot: defaults when None.
+      scenarios: a batch to run instead of drawing (e.g. loaded from a file), N >= config.n.
+      resume: keep the finished chunks of an interrupted run with the same configuration.
+    Returns:
+      The summary dictionary (also written to ``summary.json``).
+    """
+    gains = Gains() if gains is None else gains
+    robot = Robot() if robot is None else robot
+    out = Path(out)
+    plant = make_plant(config.tier)
+    controller = PaperController()
+    size = _round_chunk(config.chunk_size)
+    manifest = {"config": config.to_dict(), "gains": gains.to_dict(), "robot": robot.to_dict()}
+    run_id = _digest(manifest)
+    chunks_dir = out / "chunks"
+    manifest_path = chunks_dir / "manifest.json"
+    if chunks_dir.exists():
+        previous = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+        if not resume:
+            shutil.rmtree(chunks_dir)
+        elif previous.get("run_id") != run_id:
+            raise ValueError(
+                f"--resume: {chunks_dir} holds an interrupted sweep with a different configuration "
+                f"(run {previous.get('run_id')}, this one {run_id}); rerun without --resume to start over"
+            )
+    chunks_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(manifest_path, lambda f: f.write(json.dumps({"run_id": run_id, **manifest}, indent=1).encode()))
+
+    dt = scenarios.dt if scenarios is not None else config.generator.dt
+    horizon = scenarios.horizon if scenarios is not None else config.generator.horizon
+    run = chunk_runner(metrics_function(plant, controller, robot, gains, dt), size)
+    key = jax.random.key(config.seed)
+    spans = list(iter_chunks(config.n, size))
+    done = {p.name for p in chunks_dir.glob("chunk_*.npz")}
+    todo = [(a, b) for a, b in spans if _chunk_name(a, b) not in done]
+    if resume and len(todo) < len(spans):
+        log(f"resuming: {len(spans) - len(todo)} of {len(spans)} chunks already done")
+
+    bar = _progress(len(spans), len(spans) - len(todo), progress)
+    t0 = time.perf_counter()
+    steps_done = 0
+    compile_s = None
+    for start, stop in todo:
+        t_chunk = time.perf_counter()
+        if scenarios is not None:
+            chunk = pad_batch(scenarios[start:stop], size)
+        else:
+            chunk = random_scenarios(key, size, config.generator, robot, start=start)
+        result = trim(run(chunk), stop - start)
+        if compile_s is None:
+            compile_s = time.perf_counter() - t_chunk
+        arrays = {k: v for k, v in result._asdict().items()}
+        atomic_write(chunks_dir / _chunk_name(start, stop), lambda f, a=arrays: np.savez(f, **a))
+        steps_done += (stop - start) * horizon
+        elapsed = time.perf_counter() - t0
+        if bar is not None:
+            bar.set_postfix_str(f"{steps_done / elapsed / 1e6:.2f} M steps/s")
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t0
+
+    parts = [dict(np.load(chunks_dir / _chunk_name(a, b))) for a, b in spans]
+    metrics = {k: np.concatenate([p[k] for p in parts]) for k in Metrics._fields}
+    summary = summarize(metrics)
+    summary.update(
+        seed=config.seed,
+        tier=config.tier,
+        horizon=horizon,
+        dt=dt,
+        chunk_size=size,
+        gains=gains.to_dict(),
+        env_steps=config.n * horizon,
+        env_steps_this_run=steps_done,
+        wall_s=wall,
+        compile_s=compile_s if compile_s is not None else 0.0,
+        env_steps_per_s=steps_done / wall if steps_done else 0.0,
+        scenarios_file=config.scenarios_file,
+        devices=jax.device_count(),
+        version=_version(),
+    )
+    atomic_write(out / "metrics.npz", lambda f: np.savez(f, scenario=np.arange(config.n), **metrics))
+    atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+    shutil.rmtree(chunks_dir)
+    return summary
+
+
+def _chunk_name(start: int, stop: int) -> str:
+    return f"chunk_{start:09d}_{stop:09d}.npz"
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="chunk", desc="sweep", dynamic_ncols=True)
+
+
+def _version() -> str:
+    from jaxmobman import __version__
+
+    return __version__
+
+
+def load_sweep(path: str | Path) -> tuple[dict, dict]:
+    """Read a sweep folder: ``(summary, metrics)`` with metrics as NumPy arrays (one row each)."""
+    path = Path(path)
+    summary = json.loads((path / "summary.json").read_text())
+    with np.load(path / "metrics.npz") as data:
+        metrics = {k: data[k] for k in data.files}
+    return summary, metrics
+
+
+__all__ = ["SweepConfig", "format_summary", "load_sweep", "metrics_function", "run_sweep"]

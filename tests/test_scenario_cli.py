@@ -1,0 +1,175 @@
+import json
+import re
+
+import jax
+import numpy as np
+import pytest
+
+import jaxmobman as jm
+from jaxmobman.cli import main
+
+
+def test_generators_deterministic_per_key_and_chunking():
+    cfg = jm.GeneratorConfig(horizon=400, n_obstacles=8)
+    a = jm.random_scenarios(jax.random.key(3), 6, cfg)
+    b = jm.random_scenarios(jax.random.key(3), 6, cfg)
+    c = jm.random_scenarios(jax.random.key(3), 3, cfg, start=3)
+    for x, y, z in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), jax.tree_util.tree_leaves(c)):
+        np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(x[3:], z)
+
+
+@pytest.mark.parametrize("layout", ["uniform", "clusters", "corridor"])
+def test_generators_respect_their_bounds(layout):
+    robot = jm.Robot()
+    cfg = jm.GeneratorConfig(horizon=500, n_obstacles=10, layout=layout, max_speed=0.6)
+    sc = jm.random_scenarios(jax.random.key(0), 64, cfg)
+    jm.validate_scenarios(sc, robot)
+    dist = np.linalg.norm(np.asarray(sc.obstacles) - np.asarray(sc.q0)[:, None, 2:4], axis=-1)
+    assert dist.min() >= cfg.free_radius * 0.999
+    assert np.linalg.norm(np.asarray(sc.joystick), axis=-1).max() <= cfg.max_speed + 1e-5
+    lim = np.asarray(robot.joint_limits)
+    assert np.all((np.asarray(sc.q0)[:, :2] > lim[:, 0]) & (np.asarray(sc.q0)[:, :2] < lim[:, 1]))
+
+
+def test_scenario_file_round_trip(tmp_path):
+    sc = jm.random_scenarios(jax.random.key(0), 4, jm.GeneratorConfig(horizon=50))
+    path = jm.save_scenarios(tmp_path / "s.npz", sc)
+    back = jm.load_scenarios(path)
+    for x, y in zip(jax.tree_util.tree_leaves(sc), jax.tree_util.tree_leaves(back)):
+        np.testing.assert_array_equal(x, y)
+    assert back.dt == sc.dt
+
+
+def _write(path, **arrays):
+    np.savez(path, **arrays)
+    return path
+
+
+def _good(n=2, t=20, k=3):
+    return dict(
+        joystick=np.zeros((n, t, 2), np.float32),
+        dt=np.float64(0.01),
+        obstacles=np.full((n, k, 2), 5.0, np.float32),
+        obstacle_mask=np.ones((n, k), bool),
+        q0=np.tile(np.array([0.6, -1.2, 0, 0, 0, 0, 0], np.float32), (n, 1)),
+    )
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda a: a.update(joystick=np.zeros((2, 20, 3), np.float32)), r"joystick has shape \(2, 20, 3\)"),
+        (lambda a: a["joystick"].__setitem__((1, 4, 0), np.nan), r"joystick\[1, 4, 0\] = nan"),
+        (lambda a: a["obstacles"].__setitem__((1, 2, 1), np.inf), r"obstacles\[1, 2, 1\] = inf"),
+        (lambda a: a.update(dt=np.float64(0.0)), r"dt = 0\.0: expected a positive"),
+        (lambda a: a["q0"].__setitem__((1, 1), 3.0), r"q0\[1, 1\] = 3 rad is outside the joint limits"),
+        (lambda a: a["obstacles"].__setitem__((1, 0), [0.1, 0.0]), r"scenario 1 starts in collision"),
+        (lambda a: a.update(q0=np.zeros((2, 6), np.float32)), r"q0 has shape \(2, 6\)"),
+        (lambda a: a.update(obstacle_mask=np.ones((2, 3), np.int32)), r"obstacle_mask has dtype int32"),
+        (lambda a: a.pop("obstacles"), r"missing array 'obstacles'"),
+    ],
+)
+def test_bad_scenario_files_get_clear_errors(tmp_path, change, match):
+    arrays = _good()
+    change(arrays)
+    path = _write(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(jm.ScenarioError, match=match):
+        jm.load_scenarios(path)
+
+
+def test_cli_sweep_writes_files_and_repeats_identically(tmp_path, capsys):
+    args = ["sweep", "--n", "6", "--seed", "2", "--horizon", "150", "--chunk-size", "4", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "success rate" in out
+    sa = json.loads((tmp_path / "a" / "summary.json").read_text())
+    sb = json.loads((tmp_path / "b" / "summary.json").read_text())
+    for key in (
+        "n",
+        "seed",
+        "tier",
+        "success_rate",
+        "success_ci95",
+        "collision_rate",
+        "joint_limit_violation_rate",
+        "actuator_limit_violation_rate",
+        "max_abs_u_ratio",
+        "tracking_rmse_mean",
+        "tracking_rmse_p95",
+        "min_clearance_p05",
+        "speed_ratio_mean",
+        "env_steps",
+        "wall_s",
+        "env_steps_per_s",
+        "version",
+        "gains",
+    ):
+        assert key in sa, key
+    for key in ("success_rate", "collision_rate", "tracking_rmse_mean", "min_clearance_p05"):
+        assert sa[key] == sb[key]
+    m = np.load(tmp_path / "a" / "metrics.npz")
+    assert m["success"].shape == (6,)
+    assert not (tmp_path / "a" / "chunks").exists()
+
+
+def test_cli_sweep_replays_a_scenario_file_and_saves_scenarios(tmp_path):
+    saved = tmp_path / "sc.npz"
+    assert (
+        main(
+            [
+                "sweep",
+                "--n",
+                "3",
+                "--horizon",
+                "100",
+                "--out",
+                str(tmp_path / "a"),
+                "--no-progress",
+                "--save-scenarios",
+                str(saved),
+            ]
+        )
+        == 0
+    )
+    assert main(["sweep", "--scenarios", str(saved), "--out", str(tmp_path / "b"), "--no-progress"]) == 0
+    a = np.load(tmp_path / "a" / "metrics.npz")
+    b = np.load(tmp_path / "b" / "metrics.npz")
+    np.testing.assert_array_equal(a["tracking_rmse"], b["tracking_rmse"])
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["sweep", "--n", "0", "--out", "X"], "--n = 0: expected an integer >= 1"),
+        (["sweep", "--n", "4", "--out", "/proc/forbidden/x"], "--out /proc/forbidden/x: cannot write there"),
+        (["sweep", "--n", "4", "--out", "X", "--gains", "missing.json"], "gains file not found"),
+        (["sweep", "--n", "4", "--out", "X", "--tier", "mjx"], "not available in this version"),
+        (["sweep", "--n", "4", "--out", "X", "--aggressiveness", "2"], r"aggressiveness = 2\.0: expected in \[0, 1\]"),
+    ],
+)
+def test_cli_bad_flags_get_clear_errors(tmp_path, capsys, monkeypatch, argv, match):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert re.search(match, capsys.readouterr().err.replace("'", ""))
+
+
+def test_cli_bad_gains_file(tmp_path, capsys):
+    bad = tmp_path / "g.json"
+    gains = jm.Gains().to_dict()
+    gains["K"] = [1.0, -1.0, 1.0, 1.0]
+    bad.write_text(json.dumps(gains))
+    with pytest.raises(SystemExit):
+        main(["sweep", "--n", "2", "--out", str(tmp_path / "o"), "--gains", str(bad)])
+    assert "Gains.K" in capsys.readouterr().err
+
+
+def test_cli_reproduce_writes_figures_and_trajectory(tmp_path):
+    assert main(["reproduce", "--out", str(tmp_path)]) == 0
+    for name in ("speed_setpoint.png", "planar_view.png", "constraints.png", "trajectory.npz", "report.json"):
+        assert (tmp_path / name).stat().st_size > 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["obstacle_avoidance_spans"] >= 3 and not report["collision"]
