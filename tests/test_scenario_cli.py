@@ -173,3 +173,61 @@ def test_cli_reproduce_writes_figures_and_trajectory(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["obstacle_avoidance_spans"] >= 3 and not report["collision"]
+
+
+def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatch):
+    from jaxmobman import sweep
+
+    cfg = sweep.SweepConfig(n=10, seed=4, chunk_size=4, generator=jm.GeneratorConfig(horizon=120))
+    sweep.run_sweep(cfg, tmp_path / "full", progress=False)
+
+    real_runner = sweep.chunk_runner
+    calls = []
+
+    def interrupted_runner(fn, size):
+        run = real_runner(fn, size)
+
+        def wrapped(chunk):
+            calls.append(1)
+            if len(calls) == 2:
+                raise KeyboardInterrupt  # killed half way, during the second chunk
+            return run(chunk)
+
+        return wrapped
+
+    monkeypatch.setattr(sweep, "chunk_runner", interrupted_runner)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(cfg, tmp_path / "cut", progress=False)
+    assert len(list((tmp_path / "cut" / "chunks").glob("chunk_*.npz"))) == 1
+    assert not (tmp_path / "cut" / "summary.json").exists()
+
+    counted = []
+
+    def counting_runner(fn, size):
+        run = real_runner(fn, size)
+
+        def wrapped(chunk):
+            counted.append(1)
+            return run(chunk)
+
+        return wrapped
+
+    monkeypatch.setattr(sweep, "chunk_runner", counting_runner)
+    summary = sweep.run_sweep(cfg, tmp_path / "cut", resume=True, progress=False)
+    assert len(counted) == 2  # only the two missing chunks of three
+    full = np.load(tmp_path / "full" / "metrics.npz")
+    cut = np.load(tmp_path / "cut" / "metrics.npz")
+    for name in full.files:
+        np.testing.assert_array_equal(full[name], cut[name])
+    assert summary["success_rate"] == json.loads((tmp_path / "full" / "summary.json").read_text())["success_rate"]
+
+
+def test_resume_refuses_a_different_configuration(tmp_path, monkeypatch):
+    from jaxmobman import sweep
+
+    cfg = sweep.SweepConfig(n=6, seed=1, chunk_size=3, generator=jm.GeneratorConfig(horizon=60))
+    chunks = tmp_path / "chunks"
+    chunks.mkdir()
+    (chunks / "manifest.json").write_text(json.dumps({"run_id": "someone-else"}))
+    with pytest.raises(ValueError, match="different configuration"):
+        sweep.run_sweep(cfg, tmp_path, resume=True, progress=False)
