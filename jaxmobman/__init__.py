@@ -6,7 +6,15 @@ Data flow: robot + scenario -> controller -> plant -> rollout -> metrics -> loss
 
 from jaxmobman.arbitration import ArbitrationState
 from jaxmobman.control import ControllerState, ControlOutput, Gains, PaperController, alpha_scale
-from jaxmobman.kinematics import end_effector, input_matrix, jacobian, jacobian_bar, manipulability, weighted_pinv
+from jaxmobman.kinematics import (
+    end_effector,
+    input_matrix,
+    jacobian,
+    jacobian_bar,
+    manipulability,
+    redundant_solution,
+    weighted_pinv,
+)
 from jaxmobman.plant import KinematicPlant, PlantOutput, PlantState
 from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.robot import Robot
@@ -51,6 +59,7 @@ __all__ = [
     "map_chunks",
     "paper_scenario",
     "random_scenarios",
+    "redundant_solution",
     "rollout",
     "save_scenarios",
     "validate_scenarios",

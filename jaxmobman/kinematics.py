@@ -144,3 +144,12 @@ def weighted_pinv(
     det = _det2(a)
     a_inv = jnp.stack([jnp.stack([a[1, 1], -a[0, 1]]), jnp.stack([-a[1, 0], a[0, 0]])]) / det
     return b @ a_inv
+
+
+def redundant_solution(jstar: jax.Array, jbar: jax.Array, xi_dot: jax.Array, u0: jax.Array) -> jax.Array:
+    r"""Paper eq. 3: :math:`u = \bar J^\sharp \dot\xi + (I - \bar J^\sharp \bar J) u_0` (4,).
+
+    Every u giving the end-effector velocity ``xi_dot`` (2,) when :math:`\bar J^\sharp` is a
+    right inverse; ``u0`` (4,) is free and only moves the system in the null space of :math:`\bar J`.
+    """
+    return jstar @ xi_dot + u0 - jstar @ (jbar @ u0)
