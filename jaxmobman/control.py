@@ -32,7 +32,7 @@ import numpy as np
 
 from jaxmobman import arbitration, setpoint
 from jaxmobman._util import as_float_array, check_positive, is_concrete, pytree_dataclass, require, safe_div, safe_norm
-from jaxmobman.kinematics import end_effector, input_matrix, jacobian_bar, redundant_solution, weighted_pinv
+from jaxmobman.kinematics import end_effector, input_matrix, jacobian_bar, weighted_pinv
 from jaxmobman.potentials import (
     MANIPULABILITY,
     N_CONSTRAINTS,
@@ -374,8 +374,7 @@ class PaperController:
         xi_dot_f = filt.xi_dot_f
 
         # Operational term (section 2.3).
-        task = xi_dot_f + gains.W * (xi_ref - xi)  # (2,) operational velocity demanded
-        u_p = jstar @ task
+        u_p = jstar @ (xi_dot_f + gains.W * (xi_ref - xi))
 
         # Redundancy term (section 3): gradient projection plus the obstacle's tangential part.
         grad_n = (grad_p @ s_mat) @ null  # (4,)  ∇ᵀP S (I - J*J̄)
@@ -395,8 +394,9 @@ class PaperController:
 
         a_scale = alpha_scale(u_p, u_red, robot.u_max)
         alpha = jnp.minimum(a_scale, gains.alpha_max)
-        # The control law of section 3: eq. 3 with the task of section 2.3 and u0 scaled by alpha.
-        u = redundant_solution(jstar, jbar, task, alpha * u0)
+        # The control law of section 3: eq. 3 (redundant_solution) with u0 scaled by alpha, from the
+        # two terms already computed, so the limits alpha_scale guarantees hold exactly for u.
+        u = u_p + alpha * u_red
         ratio = jnp.max(jnp.abs(u) / robot.u_max)
         u_sent = u / jnp.maximum(ratio, 1.0)
 

@@ -49,3 +49,16 @@ def test_null_space_motion_leaves_end_effector_still(x64, rng):
         null = jnp.eye(4) - jm.weighted_pinv(jbar, mx) @ jbar
         u0 = jnp.asarray(rng.normal(size=4))
         assert float(jnp.linalg.norm(jbar @ null @ u0)) < 1e-13 * (1 + float(jnp.linalg.norm(u0)))
+
+
+def test_redundant_solution_realises_the_task_whatever_u0(x64, rng):
+    robot = jm.Robot()
+    q = jnp.asarray([0.4, -1.1, 0.0, 0.0, 0.3, 0.0, 0.0])
+    jbar = jm.jacobian_bar(robot, q)
+    jstar = jm.weighted_pinv(jbar, jnp.ones(4))
+    xi_dot = jnp.asarray([0.2, -0.1])
+    for _ in range(10):
+        u0 = jnp.asarray(rng.normal(size=4))
+        u = jm.redundant_solution(jstar, jbar, xi_dot, u0)
+        np.testing.assert_allclose(jbar @ u, xi_dot, atol=1e-12)
+        np.testing.assert_allclose(u, jstar @ xi_dot + (jnp.eye(4) - jstar @ jbar) @ u0, atol=1e-12)
