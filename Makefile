@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= runs
 
-.PHONY: demo test test-slow test-all lint format reproduce clean
+.PHONY: demo test test-slow test-all lint format reproduce bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,10 @@ demo: $(STAMP)
 ## The paper's figures (speed set-point filtering, planar view) in $(OUT)/reproduce.
 reproduce: $(STAMP)
 	$(BIN)/jaxmobman reproduce --out $(OUT)/reproduce
+
+## Throughput of the batched rollout vs NumPy and a Python loop (runs/bench.json).
+bench: $(STAMP)
+	$(BIN)/jaxmobman bench --out $(OUT)/bench.json
 
 ## Lint and the default test suite (what CI runs).
 test: $(STAMP) lint

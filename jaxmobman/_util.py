@@ -133,6 +133,29 @@ def safe_div(num: jax.Array, den: jax.Array, tiny: float = 1e-12) -> jax.Array:
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
 
+def ordered_sum(x: jax.Array, axis: int = 0) -> jax.Array:
+    """Sum along ``axis`` by a fixed pairwise tree of elementwise additions.
+
+    XLA on CPU may vectorise a reduction differently for another batch size or sharding, which
+    changes the rounding; this sum's order depends only on the length of ``axis``, so a scenario
+    gives bitwise the same result whatever batch, chunk or device it runs in (and pairwise
+    summation is also more accurate than a running sum).
+    """
+    x = jnp.moveaxis(jnp.asarray(x), axis, 0)
+    if x.shape[0] == 0:
+        return jnp.zeros(x.shape[1:], x.dtype)
+    while x.shape[0] > 1:
+        if x.shape[0] % 2:
+            x = jnp.concatenate([x, jnp.zeros_like(x[:1])], axis=0)
+        x = x[0::2] + x[1::2]
+    return x[0]
+
+
+def ordered_mean(x: jax.Array, axis: int = 0) -> jax.Array:
+    """Mean along ``axis`` with the fixed summation order of :func:`ordered_sum`."""
+    return ordered_sum(x, axis) / jnp.shape(x)[axis]
+
+
 def perp(v: jax.Array) -> jax.Array:
     """Rotate a planar vector (..., 2) by +90 degrees: (x, y) -> (-y, x)."""
     return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)

@@ -1,4 +1,4 @@
-"""The ``jaxmobman`` command: ``sweep`` (batched evaluation) and ``reproduce`` (paper figures)."""
+"""The ``jaxmobman`` command: ``sweep`` (batched evaluation), ``reproduce`` (paper figures), ``bench``."""
 
 from __future__ import annotations
 
@@ -23,6 +23,16 @@ def _positive_int(name: str):
     return parse
 
 
+def _part(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--part {text!r}: expected I/P, e.g. 0/4") from None
+    if not (count >= 1 and 0 <= index < count):
+        raise argparse.ArgumentTypeError(f"--part {text!r}: expected 0 <= I < P")
+    return index, count
+
+
 def _check_writable(parser: argparse.ArgumentParser, out: str) -> Path:
     path = Path(out)
     try:
@@ -32,6 +42,38 @@ def _check_writable(parser: argparse.ArgumentParser, out: str) -> Path:
     except OSError as exc:
         parser.error(f"--out {out}: cannot write there ({exc.strerror or exc})")
     return path
+
+
+def configure_host_devices(count: int | None = None) -> int | None:
+    """Give JAX one CPU device per core (up to 8), so the scenario axis is sharded over every core.
+
+    One XLA CPU device runs on one core. This sets ``jax_num_cpu_devices``, which works only before
+    JAX runs its first operation: it does nothing once JAX has started, or when ``XLA_FLAGS``
+    already sets ``--xla_force_host_platform_device_count``. ``JAXMOBMAN_HOST_DEVICES`` overrides
+    the count (``1`` keeps a single device). Results do not depend on the count. Returns the
+    count set, or None.
+    """
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return None
+    if count is None:
+        env = os.environ.get("JAXMOBMAN_HOST_DEVICES")
+        if env is not None:
+            try:
+                count = int(env)
+            except ValueError:
+                count = 0
+            if count < 1:
+                raise SystemExit(f"JAXMOBMAN_HOST_DEVICES = {env!r}: expected an integer >= 1")
+        else:
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+            count = min(cores, 8)
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:  # JAX has already run something in this process
+        return None
+    return count
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -85,6 +127,14 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--aggressiveness", type=float, default=0.5, help="operator aggressiveness in [0, 1]")
     sw.add_argument("--save-scenarios", default=None, help="also write the scenarios run to this .npz file")
     sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    sw.add_argument(
+        "--part",
+        type=_part,
+        default=(0, 1),
+        metavar="I/P",
+        help="run only part I of P (chunks I, I+P, ...) into a shared --out: one part per host; the part "
+        "that completes the set writes the results (default 0/1, everything)",
+    )
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rp = sub.add_parser(
@@ -95,15 +145,43 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--out", required=True, help="output folder")
     rp.add_argument("--gains", default=None, help="gains.json to use instead of the defaults")
+
+    bn = sub.add_parser(
+        "bench",
+        help="throughput of the batched rollout vs NumPy and a Python loop (benchmarks/throughput.py)",
+        description="Measure jaxmobman's batched rollout, the same controller in vectorised NumPy "
+        "(scalar-unrolled and matrix forms) and a per-step Python loop side by side, and the peak "
+        "memory of a large sweep; print the ratios and write a JSON record.",
+    )
+    bn.add_argument("--out", default="runs/bench.json", help="JSON record (default runs/bench.json)")
+    bn.add_argument("--n", type=_positive_int("--n"), default=4096, help="scenarios (default 4096)")
+    bn.add_argument("--horizon", type=_positive_int("--horizon"), default=2000, help="steps (default 2000)")
+    bn.add_argument("--repeats", type=_positive_int("--repeats"), default=3, help="best of (default 3)")
+    bn.add_argument("--quick", action="store_true", help="tiny sizes and no memory sweep (a smoke run)")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    configure_host_devices()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "sweep":
         return _sweep(parser, args)
+    if args.command == "bench":
+        return _bench(parser, args)
     return _reproduce(parser, args)
+
+
+def _bench(parser, args) -> int:
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "throughput.py"
+    if not script.exists():
+        parser.error(f"bench: {script} not found; `jaxmobman bench` runs from a source checkout (pip install -e .)")
+    _check_writable(parser, str(Path(args.out).parent))
+    sys.path.insert(0, str(script.parent.parent))
+    from benchmarks import throughput
+
+    argv = ["--out", args.out, "--n", str(args.n), "--horizon", str(args.horizon), "--repeats", str(args.repeats)]
+    return throughput.main(argv + (["--quick"] if args.quick else []))
 
 
 def _load_gains(parser, path):
@@ -168,10 +246,18 @@ def _sweep(parser, args) -> int:
     )
     try:
         summary = run_sweep(
-            config, out, gains=gains, scenarios=scenarios, resume=args.resume, progress=not args.no_progress
+            config,
+            out,
+            gains=gains,
+            scenarios=scenarios,
+            resume=args.resume,
+            progress=not args.no_progress,
+            part=args.part,
         )
     except ValueError as exc:
         parser.error(str(exc))
+    if summary is None:  # a part finished before the others
+        return 0
     if args.save_scenarios:
         import jax
 
@@ -181,8 +267,9 @@ def _sweep(parser, args) -> int:
         save_scenarios(args.save_scenarios, sc)
     print(format_summary(summary))
     print(
-        f"{summary['env_steps']:,} control steps; {summary['env_steps_per_s'] / 1e6:.2f} M steps/s "
-        f"({summary['wall_s']:.1f} s, first chunk with compilation {summary['compile_s']:.1f} s)"
+        f"{summary['env_steps']:,} control steps in {summary['wall_s']:.1f} s on {summary['devices']} device(s); "
+        f"{summary['env_steps_per_s'] / 1e6:.2f} M steps/s after the first chunk, "
+        f"which took {summary['compile_s']:.1f} s with compilation"
     )
     print(f"wrote {out / 'summary.json'} and {out / 'metrics.npz'}")
     return 0

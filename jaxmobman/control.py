@@ -31,8 +31,27 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmobman import arbitration, setpoint
-from jaxmobman._util import as_float_array, check_positive, is_concrete, pytree_dataclass, require, safe_div, safe_norm
-from jaxmobman.kinematics import end_effector, input_matrix, jacobian_bar, weighted_pinv
+from jaxmobman._util import (
+    as_float_array,
+    check_positive,
+    is_concrete,
+    ordered_sum,
+    pytree_dataclass,
+    require,
+    safe_div,
+    safe_norm,
+)
+from jaxmobman.kinematics import (
+    ArmTerms,
+    arm_terms,
+    end_effector,
+    end_effector_xy,
+    input_matrix,
+    jacobian_bar,
+    jbar_columns,
+    weighted_pinv,
+    weighted_pinv_rows,
+)
 from jaxmobman.potentials import (
     MANIPULABILITY,
     N_CONSTRAINTS,
@@ -40,8 +59,10 @@ from jaxmobman.potentials import (
     PotentialParams,
     choose_tangent_sign,
     indicators,
+    joint_limit_margin,
     obstacle_barrier,
     obstacle_geometry,
+    potential_terms,
     potentials,
     tangential_direction,
 )
@@ -313,6 +334,10 @@ class PaperController:
             tangent_sign=jnp.ones((n_obstacles,), dtype),
         )
 
+    def measure(self, robot: Robot, q: jax.Array) -> ArmTerms:
+        """The trigonometric terms of ``q`` (7,) the step needs (:func:`~jaxmobman.kinematics.arm_terms`)."""
+        return arm_terms(robot, q)
+
     def step(
         self,
         robot: Robot,
@@ -323,6 +348,7 @@ class PaperController:
         obstacles: jax.Array,
         mask: jax.Array,
         dt: float,
+        arm: ArmTerms | None = None,
     ) -> tuple[ControllerState, ControlOutput]:
         """One control period.
 
@@ -331,34 +357,83 @@ class PaperController:
           xi_dot_cmd: (2,) [m/s] operator's velocity set-point, world frame.
           obstacles: (K, 2) [m] point obstacles; mask: (K,) bool, which of them exist.
           dt: control period [s].
+          arm: :meth:`measure` of ``q`` when the caller has it already. The rollout computes it
+            at the end of the previous step and carries it, so every sine and cosine of the
+            step is evaluated once: XLA on CPU otherwise recomputes them inside every fused
+            loop that reads them (several times per step).
+
+        This is the fast form: every small vector and matrix (J̄, J̄*, I - J̄*J̄, ∇P S) is written
+        out as its scalar entries, and ∇P is derived by hand
+        (:func:`~jaxmobman.potentials.potential_terms`), so ``vmap`` over scenarios gives
+        elementwise operations over the batch that XLA fuses into a few vectorised loops.
+        :class:`ReferenceController` is the same law written with matrices and autodiff; the
+        tests check that both give the same trajectories.
         """
-        xi = end_effector(robot, q)
-        jbar = jacobian_bar(robot, q)  # (2, 4)
-        jstar = weighted_pinv(jbar, gains.Mx, gains.pinv_sigma_floor, gains.pinv_damping)  # (4, 2)
-        null = jnp.eye(4, dtype=q.dtype) - jstar @ jbar  # (4, 4) I - J* J̄
-        s_mat = input_matrix(robot, q)  # (7, 4)
+        arm = self.measure(robot, q) if arm is None else arm
+        xi = jnp.stack(end_effector_xy(q, arm))
+        cols = jbar_columns(arm)  # J̄, by columns
+        rows = weighted_pinv_rows(cols, gains.Mx, gains.pinv_sigma_floor, gains.pinv_damping)  # J̄*, by rows
+        null = [
+            [float(i == j) - (rows[i][0] * cols[j][0] + rows[i][1] * cols[j][1]) for j in range(4)] for i in range(4)
+        ]
 
-        # Arbitration on the indicators, then the beta^3 blend of the potentials.
-        pparams = gains.potential_params()
-        geom = obstacle_geometry(robot, q, obstacles, mask)
-        on, off = gains.thresholds()
-        ind = indicators(robot, q, geom.clearance)  # (C,)
-        arb = arbitration.step(state.arbitration, ind, on, off, dt, gains.transition_time, self.priority)
-        weights = arbitration.blend_weights(arb)  # (C,)
+        terms = potential_terms(robot, q, arm, obstacles, mask, gains.potential_params())
+        margin = joint_limit_margin(robot, q)
+        ind = jnp.stack([jnp.min(terms.clearance), margin[0], margin[1], terms.manipulability])
+        arb, weights = self._arbitrate(gains, state, ind, dt)
+        w_obs, w_j1, w_j2, w_m = (weights[i] for i in range(N_CONSTRAINTS))
+        p_all = terms.values
+        potential = w_obs * p_all[0] + w_j1 * p_all[1] + w_j2 * p_all[2] + w_m * p_all[3]
+        safety = potential - w_m * p_all[MANIPULABILITY]
 
-        def blended(qq):
-            p = potentials(robot, qq, obstacles, mask, pparams)
-            return weights @ p, p
-
-        (potential, p_all), grad_p = jax.value_and_grad(blended, has_aux=True)(q)  # grad_p (7,)
-        safety = weights @ p_all - weights[MANIPULABILITY] * p_all[MANIPULABILITY]
-
-        # Set-point filter (eqs. 4-5) with K_f from the speed cap, alpha and the safety potential.
+        # Set-point filter (eqs. 4-5); the speed cap needs J̄* d along the operator's direction.
         raw_speed = safe_norm(xi_dot_cmd)
-        direction = safe_div(xi_dot_cmd, raw_speed)
-        cap = jnp.minimum(
-            gains.xi_dot_max, setpoint.direction_speed_cap(jstar, direction, robot.u_max, gains.speed_margin)
+        d = safe_div(xi_dot_cmd, raw_speed)
+        rates = jnp.stack([r[0] * d[0] + r[1] * d[1] for r in rows])
+        filt, k_f = self._set_point(robot, gains, state, xi_dot_cmd, raw_speed, rates, safety, dt)
+        xi_ref = state.filter.xi_ref
+        xi_dot_f = filt.xi_dot_f
+
+        # Operational term (section 2.3): u_p = J̄* (xi_dot_f + W (xi_ref - xi)).
+        e = xi_dot_f + gains.W * (xi_ref - xi)
+        u_p = jnp.stack([r[0] * e[0] + r[1] * e[1] for r in rows])
+
+        # Redundancy term (section 3): grad_n = ∇ᵀP S (I - J̄*J̄); ∇P has no theta or wheel part,
+        # so ∇ᵀP S = [dP/dqb1, dP/dqb2, heading . dP/dp, 0].
+        gs = (
+            w_j1 * terms.d_joint[0] + w_m * terms.d_manipulability[0],
+            w_j2 * terms.d_joint[1] + w_m * terms.d_manipulability[1],
+            w_obs * (terms.d_obstacle[0] * arm.c + terms.d_obstacle[1] * arm.s),
         )
+        grad_n = jnp.stack([gs[0] * null[0][j] + gs[1] * null[1][j] + gs[2] * null[2][j] for j in range(4)])
+
+        # Tangential component: sum_k |phi'(c_k)| t_k, t_k = s_k rot90(n_k), signs frozen inside.
+        speed_f = safe_norm(xi_dot_f)
+        tx = jnp.where(speed_f > 1e-3, xi_dot_f[0], arm.c)
+        ty = jnp.where(speed_f > 1e-3, xi_dot_f[1], arm.s)
+        fresh = jnp.where(terms.normal_x * ty - terms.normal_y * tx >= 0.0, 1.0, -1.0)  # choose_tangent_sign
+        sign = jnp.where(terms.clearance < gains.obstacle_influence, state.tangent_sign, fresh)
+        push = jnp.abs(terms.slope) * sign
+        vtx = w_obs * ordered_sum(-push * terms.normal_y)
+        vty = w_obs * ordered_sum(push * terms.normal_x)
+        zero = jnp.zeros_like(vtx)
+        u_t = jnp.stack([zero, zero, arm.c * vtx + arm.s * vty, (arm.c * vty - arm.s * vtx) / robot.platform_radius])
+        u0 = -gains.K * grad_n + tangential_command(grad_n, u_t, gains.K, gains.tangential_gain)
+        u_red = jnp.stack([sum(null[i][j] * u0[j] for j in range(4)) for i in range(4)])
+
+        return self._finish(robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi)
+
+    # Pieces shared by the fast and the reference forms ------------------------------------------
+
+    def _arbitrate(self, gains: Gains, state: ControllerState, ind: jax.Array, dt: float):
+        on, off = gains.thresholds()
+        arb = arbitration.step(state.arbitration, ind, on, off, dt, gains.transition_time, self.priority)
+        return arb, arbitration.blend_weights(arb)
+
+    @staticmethod
+    def _set_point(robot, gains, state, xi_dot_cmd, raw_speed, rates, safety, dt):
+        """The filter gain K_f (from the speed cap along J̄* d, alpha, the safety potential) and eqs. 4-5."""
+        cap = jnp.minimum(gains.xi_dot_max, setpoint.speed_cap_from_rates(rates, robot.u_max, gains.speed_margin))
         k_f = setpoint.speed_gain(
             raw_speed,
             cap,
@@ -369,29 +444,11 @@ class PaperController:
             gains.slow_potential,
             gains.speed_floor,
         )
-        filt = setpoint.step(state.filter, xi_dot_cmd, k_f, gains.xi_ddot_max, gains.tau_min, dt)
-        xi_ref = state.filter.xi_ref
-        xi_dot_f = filt.xi_dot_f
+        return setpoint.step(state.filter, xi_dot_cmd, k_f, gains.xi_ddot_max, gains.tau_min, dt), k_f
 
-        # Operational term (section 2.3).
-        u_p = jstar @ (xi_dot_f + gains.W * (xi_ref - xi))
-
-        # Redundancy term (section 3): gradient projection plus the obstacle's tangential part.
-        grad_n = (grad_p @ s_mat) @ null  # (4,)  ∇ᵀP S (I - J*J̄)
-        heading = s_mat[2:4, 2]
-        travel = jnp.where(safe_norm(xi_dot_f) > 1e-3, xi_dot_f, heading)
-        inside = geom.clearance < gains.obstacle_influence
-        sign = jnp.where(inside, state.tangent_sign, choose_tangent_sign(geom.normal, travel))
-        dphi = jax.jvp(
-            lambda c: obstacle_barrier(c, gains.obstacle_influence),
-            (geom.clearance,),
-            (jnp.ones_like(geom.clearance),),
-        )[1]  # (K,) dφ/dc
-        v_t = weights[OBSTACLE] * (jnp.abs(dphi) @ tangential_direction(geom.normal, sign))  # (2,) world
-        u_t = platform_tangent_input(v_t, heading, robot.platform_radius)  # (4,)
-        u0 = -gains.K * grad_n + tangential_command(grad_n, u_t, gains.K, gains.tangential_gain)
-        u_red = null @ u0
-
+    @staticmethod
+    def _finish(robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi):
+        """alpha scaling, the control law u = u_p + alpha u_red, the last guard, and the outputs."""
         a_scale = alpha_scale(u_p, u_red, robot.u_max)
         alpha = jnp.minimum(a_scale, gains.alpha_max)
         # The control law of section 3: eq. 3 (redundant_solution) with u0 scaled by alpha, from the
@@ -399,7 +456,6 @@ class PaperController:
         u = u_p + alpha * u_red
         ratio = jnp.max(jnp.abs(u) / robot.u_max)
         u_sent = u / jnp.maximum(ratio, 1.0)
-
         new_state = ControllerState(filter=filt, arbitration=arb, alpha=alpha, tangent_sign=sign)
         out = ControlOutput(
             u=u_sent,
@@ -415,8 +471,78 @@ class PaperController:
             potentials=p_all,
             indicators=ind,
             xi=xi,
-            xi_ref=xi_ref,
-            xi_dot_f=xi_dot_f,
+            xi_ref=state.filter.xi_ref,
+            xi_dot_f=filt.xi_dot_f,
             k_f=k_f,
         )
         return new_state, out
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceController(PaperController):
+    """The same controller as :class:`PaperController`, written the way the paper writes it.
+
+    Matrices (J̄ (2, 4), J̄* (4, 2), S (7, 4), I - J̄*J̄ (4, 4)) and ∇P by ``jax.value_and_grad``
+    of :func:`~jaxmobman.potentials.potentials`. Slower under ``vmap`` on CPU (tiny matrices
+    innermost); it is kept as the readable reference the fast form is tested against, and
+    accepts a full (4, 4) ``Mx`` through :func:`~jaxmobman.kinematics.weighted_pinv`.
+    """
+
+    def step(
+        self,
+        robot: Robot,
+        gains: Gains,
+        state: ControllerState,
+        q: jax.Array,
+        xi_dot_cmd: jax.Array,
+        obstacles: jax.Array,
+        mask: jax.Array,
+        dt: float,
+        arm: ArmTerms | None = None,
+    ) -> tuple[ControllerState, ControlOutput]:
+        """One control period (same arguments and results as :meth:`PaperController.step`)."""
+        del arm  # recomputed from q by the matrix functions
+        xi = end_effector(robot, q)
+        jbar = jacobian_bar(robot, q)  # (2, 4)
+        jstar = weighted_pinv(jbar, gains.Mx, gains.pinv_sigma_floor, gains.pinv_damping)  # (4, 2)
+        null = jnp.eye(4, dtype=q.dtype) - jstar @ jbar  # (4, 4) I - J* J̄
+        s_mat = input_matrix(robot, q)  # (7, 4)
+
+        # Arbitration on the indicators, then the beta^3 blend of the potentials.
+        pparams = gains.potential_params()
+        geom = obstacle_geometry(robot, q, obstacles, mask)
+        ind = indicators(robot, q, geom.clearance)  # (C,)
+        arb, weights = self._arbitrate(gains, state, ind, dt)
+
+        def blended(qq):
+            p = potentials(robot, qq, obstacles, mask, pparams)
+            return weights @ p, p
+
+        (potential, p_all), grad_p = jax.value_and_grad(blended, has_aux=True)(q)  # grad_p (7,)
+        safety = weights @ p_all - weights[MANIPULABILITY] * p_all[MANIPULABILITY]
+
+        # Set-point filter (eqs. 4-5) with K_f from the speed cap, alpha and the safety potential.
+        raw_speed = safe_norm(xi_dot_cmd)
+        direction = safe_div(xi_dot_cmd, raw_speed)
+        filt, k_f = self._set_point(robot, gains, state, xi_dot_cmd, raw_speed, jstar @ direction, safety, dt)
+
+        # Operational term (section 2.3).
+        u_p = jstar @ (filt.xi_dot_f + gains.W * (state.filter.xi_ref - xi))
+
+        # Redundancy term (section 3): gradient projection plus the obstacle's tangential part.
+        grad_n = (grad_p @ s_mat) @ null  # (4,)  ∇ᵀP S (I - J*J̄)
+        heading = s_mat[2:4, 2]
+        travel = jnp.where(safe_norm(filt.xi_dot_f) > 1e-3, filt.xi_dot_f, heading)
+        inside = geom.clearance < gains.obstacle_influence
+        sign = jnp.where(inside, state.tangent_sign, choose_tangent_sign(geom.normal, travel))
+        dphi = jax.jvp(
+            lambda c: obstacle_barrier(c, gains.obstacle_influence),
+            (geom.clearance,),
+            (jnp.ones_like(geom.clearance),),
+        )[1]  # (K,) dφ/dc
+        v_t = weights[OBSTACLE] * (jnp.abs(dphi) @ tangential_direction(geom.normal, sign))  # (2,) world
+        u_t = platform_tangent_input(v_t, heading, robot.platform_radius)  # (4,)
+        u0 = -gains.K * grad_n + tangential_command(grad_n, u_t, gains.K, gains.tangential_gain)
+        u_red = null @ u0
+
+        return self._finish(robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi)

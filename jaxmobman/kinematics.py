@@ -12,6 +12,8 @@ with ``m`` the arm mount in the platform frame.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -19,18 +21,70 @@ from jaxmobman._util import perp, safe_sqrt
 from jaxmobman.robot import Robot
 
 
-def _arm_vectors(robot: Robot, q: jax.Array):
-    """World-frame vectors of the mount, link 1 and link 2 (each (2,)); one sin/cos per angle."""
+class ArmTerms(NamedTuple):
+    """World-frame geometry of the arm at one configuration, as scalars (one sin/cos per angle).
+
+    The controller's fast path works on these scalars instead of small matrices: under ``vmap``
+    every operation on them is elementwise over the scenario axis, which XLA fuses into a few
+    vectorised loops (see ``PERF_NOTES`` in the README's performance section).
+    """
+
+    c: jax.Array  # cos(theta)
+    s: jax.Array  # sin(theta)
+    mx: jax.Array  # arm mount R(theta) m, x [m]
+    my: jax.Array  # arm mount, y [m]
+    l1x: jax.Array  # link 1 vector l1 e(theta + qb1), x [m]
+    l1y: jax.Array
+    l2x: jax.Array  # link 2 vector l2 e(theta + qb1 + qb2), x [m]
+    l2y: jax.Array
+
+
+def arm_terms(robot: Robot, q: jax.Array) -> ArmTerms:
+    """The :class:`ArmTerms` of configuration ``q`` (7,)."""
     theta = q[4]
     a1 = theta + q[0]
     a2 = a1 + q[1]
     c, s = jnp.cos(theta), jnp.sin(theta)
-    mount = jnp.stack(
-        [c * robot.arm_mount[0] - s * robot.arm_mount[1], s * robot.arm_mount[0] + c * robot.arm_mount[1]]
+    m0, m1 = robot.arm_mount[0], robot.arm_mount[1]
+    l1, l2 = robot.link_lengths[0], robot.link_lengths[1]
+    return ArmTerms(
+        c=c,
+        s=s,
+        mx=c * m0 - s * m1,
+        my=s * m0 + c * m1,
+        l1x=l1 * jnp.cos(a1),
+        l1y=l1 * jnp.sin(a1),
+        l2x=l2 * jnp.cos(a2),
+        l2y=l2 * jnp.sin(a2),
     )
-    link1 = robot.link_lengths[0] * jnp.stack([jnp.cos(a1), jnp.sin(a1)])
-    link2 = robot.link_lengths[1] * jnp.stack([jnp.cos(a2), jnp.sin(a2)])
-    return mount, link1, link2, jnp.stack([c, s])
+
+
+def end_effector_xy(q: jax.Array, arm: ArmTerms) -> tuple[jax.Array, jax.Array]:
+    """End-effector position as two scalars ``(x_EE, y_EE)`` [m] from :func:`arm_terms`."""
+    return q[2] + arm.mx + arm.l1x + arm.l2x, q[3] + arm.my + arm.l1y + arm.l2y
+
+
+def jbar_columns(arm: ArmTerms) -> tuple[tuple[jax.Array, jax.Array], ...]:
+    r"""The four columns of :math:`\bar J` (eq. 2) as ``(x, y)`` scalar pairs.
+
+    ``d xi/d qb1 = perp(l_1 + l_2)``, ``d xi/d qb2 = perp(l_2)``, the heading
+    ``(cos theta, sin theta)`` (for v) and ``d xi/d theta = perp(m + l_1 + l_2)`` (for omega).
+    """
+    d_qb2 = (-arm.l2y, arm.l2x)
+    d_qb1 = (-arm.l1y - arm.l2y, arm.l1x + arm.l2x)
+    d_theta = (d_qb1[0] - arm.my, d_qb1[1] + arm.mx)
+    return d_qb1, d_qb2, (arm.c, arm.s), d_theta
+
+
+def _arm_vectors(robot: Robot, q: jax.Array):
+    """World-frame vectors of the mount, link 1 and link 2 (each (2,)) and the heading."""
+    a = arm_terms(robot, q)
+    return (
+        jnp.stack([a.mx, a.my]),
+        jnp.stack([a.l1x, a.l1y]),
+        jnp.stack([a.l2x, a.l2y]),
+        jnp.stack([a.c, a.s]),
+    )
 
 
 def end_effector(robot: Robot, q: jax.Array) -> jax.Array:
@@ -153,3 +207,28 @@ def redundant_solution(jstar: jax.Array, jbar: jax.Array, xi_dot: jax.Array, u0:
     right inverse; ``u0`` (4,) is free and only moves the system in the null space of :math:`\bar J`.
     """
     return jstar @ xi_dot + u0 - jstar @ (jbar @ u0)
+
+
+def weighted_pinv_rows(
+    columns: tuple[tuple[jax.Array, jax.Array], ...],
+    mx: jax.Array,
+    sigma_floor: float | jax.Array = 1e-2,
+    damping: float | jax.Array = 1e-2,
+) -> tuple[tuple[jax.Array, jax.Array], ...]:
+    r""":func:`weighted_pinv` in scalar form: the four rows of :math:`\bar J^\star_{M_x}` as pairs.
+
+    The same formula (and the same smooth damping) for a diagonal :math:`M_x` (``mx`` (4,)),
+    written on the scalar entries: ``columns`` are :func:`jbar_columns`. Row k is
+    :math:`m_k^{-1} \bar J_{:,k}^T A^{-1}` with :math:`A = \sum_k m_k^{-1} \bar J_{:,k} \bar J_{:,k}^T + \lambda^2 I`.
+    """
+    inv_m = [1.0 / mx[k] for k in range(4)]
+    b = [(inv_m[k] * columns[k][0], inv_m[k] * columns[k][1]) for k in range(4)]
+    a00 = sum(b[k][0] * columns[k][0] for k in range(4))
+    a01 = sum(b[k][0] * columns[k][1] for k in range(4))
+    a11 = sum(b[k][1] * columns[k][1] for k in range(4))
+    radius = safe_sqrt(0.25 * (a00 - a11) ** 2 + a01 * a01)
+    sigma2 = jnp.maximum(0.5 * (a00 + a11) - radius, 0.0)
+    lam2 = (damping * jnp.clip(1.0 - sigma2 / sigma_floor**2, 0.0, 1.0)) ** 2
+    a00, a11 = a00 + lam2, a11 + lam2
+    inv_det = 1.0 / (a00 * a11 - a01 * a01)
+    return tuple(((bx * a11 - by * a01) * inv_det, (by * a00 - bx * a01) * inv_det) for bx, by in b)

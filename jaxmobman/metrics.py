@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmobman._util import ordered_mean, ordered_sum
 from jaxmobman.potentials import CONSTRAINTS, N_CONSTRAINTS
 from jaxmobman.robot import Robot
 from jaxmobman.rollout import Trajectory
@@ -68,8 +69,8 @@ def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
     max_accel = jnp.max(accel, initial=0.0)
     err = jnp.linalg.norm(traj.xi_ref - traj.xi, axis=-1)
     tracking_max = jnp.max(err)
-    raw_speed = jnp.sum(jnp.linalg.norm(traj.xi_dot_raw, axis=-1))
-    filt_speed = jnp.sum(jnp.linalg.norm(traj.xi_dot_f, axis=-1))
+    raw_speed = ordered_sum(jnp.linalg.norm(traj.xi_dot_raw, axis=-1))
+    filt_speed = ordered_sum(jnp.linalg.norm(traj.xi_dot_f, axis=-1))
     speed_ratio = jnp.where(raw_speed > 0, filt_speed / jnp.where(raw_speed > 0, raw_speed, 1.0), 1.0)
     collision = min_clearance <= 0.0
     jl = excess > 0.0
@@ -89,11 +90,11 @@ def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
         accel_violation=max_accel > 1.0 + LIMIT_SLACK,
         max_accel_ratio=max_accel,
         torque_saturation_fraction=jnp.mean(traj.saturated),
-        tracking_rmse=jnp.sqrt(jnp.mean(err**2)),
+        tracking_rmse=jnp.sqrt(ordered_mean(err**2)),
         tracking_max=tracking_max,
         tracking_failure=track_fail,
         active_fraction=active_fraction,
-        alpha_mean=jnp.mean(traj.alpha),
+        alpha_mean=ordered_mean(traj.alpha),
         speed_ratio=speed_ratio,
     )
 

@@ -73,10 +73,15 @@ def actuators_to_u(robot: Robot, speed: jax.Array) -> jax.Array:
 
 def unicycle_step(pose: jax.Array, v: jax.Array, omega: jax.Array, h: float) -> jax.Array:
     """Exact pose (3,) ``[x, y, theta]`` after ``h`` [s] at constant ``v`` [m/s], ``omega`` [rad/s]."""
+    return jnp.stack(unicycle_step_xy(pose[0], pose[1], pose[2], v, omega, h))
+
+
+def unicycle_step_xy(x, y, theta, v, omega, h: float):
+    """:func:`unicycle_step` on scalars: ``(x, y, theta)`` after ``h`` [s]."""
     half = 0.5 * omega * h
     chord = v * h * jnp.sinc(half / jnp.pi)  # sin(half)/half, smooth at 0
-    mid = pose[2] + half
-    return jnp.stack([pose[0] + chord * jnp.cos(mid), pose[1] + chord * jnp.sin(mid), pose[2] + omega * h])
+    mid = theta + half
+    return x + chord * jnp.cos(mid), y + chord * jnp.sin(mid), theta + omega * h
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,25 +122,44 @@ class KinematicPlant:
         return PlantState(q=q0, speed=zeros, integral=zeros)
 
     def step(self, robot: Robot, state: PlantState, u: jax.Array, dt: float) -> tuple[PlantState, PlantOutput]:
-        """Hold the command ``u`` (4,) for one control period ``dt`` [s] (zero-order hold)."""
+        """Hold the command ``u`` (4,) for one control period ``dt`` [s] (zero-order hold).
+
+        Written on scalars (one per actuator and pose coordinate), so that under ``vmap`` every
+        operation of the substep loop is elementwise over the batch.
+        """
         h = dt / self.substeps
         decay = math.exp(-h / self.motor_tau)
+        r, b = robot.wheel_radius, robot.half_track
         rated_speed, rated_accel = actuator_ratings(robot)
-        ref = u_to_actuators(robot, u)
-        c_max = self.drive_headroom * rated_speed
-        z_max = 0.5 * rated_speed / self.ki if self.ki > 0 else jnp.zeros_like(rated_speed)
-        dw_max = self.accel_headroom * rated_accel * h
-        q, speed, integral = state
-        saturated = jnp.zeros((), bool)
-        for _ in range(self.substeps):
-            error = ref - speed
-            integral = jnp.clip(integral + error * h, -z_max, z_max)
-            command = jnp.clip(ref + self.kp * error + self.ki * integral, -c_max, c_max)
-            target = command + (speed - command) * decay
-            change = target - speed
-            saturated = saturated | jnp.any(jnp.abs(change) > dw_max)
-            speed = speed + jnp.clip(change, -dw_max, dw_max)
-            u_now = actuators_to_u(robot, speed)
-            pose = unicycle_step(q[2:5], u_now[2], u_now[3], h)
-            q = jnp.concatenate([q[0:2] + speed[0:2] * h, pose, q[5:7] + speed[2:4] * h])
-        return PlantState(q, speed, integral), PlantOutput(actuators_to_u(robot, speed), saturated)
+        ref = [u[0], u[1], (u[2] + b * u[3]) / r, (u[2] - b * u[3]) / r]  # u_to_actuators
+        speed = [state.speed[i] for i in range(4)]
+        integral = [state.integral[i] for i in range(4)]
+        c_max = [self.drive_headroom * rated_speed[i] for i in range(4)]
+        z_max = [0.5 * rated_speed[i] / self.ki if self.ki > 0 else 0.0 * rated_speed[i] for i in range(4)]
+        dw_max = [self.accel_headroom * rated_accel[i] * h for i in range(4)]
+        pose = tuple(state.q[i] for i in range(7))
+        excess = tuple(jnp.zeros_like(speed[0]) for _ in range(4))  # largest |change| - dw_max seen
+
+        def substep(carry, _):
+            (qb1, qb2, x, y, theta, phi_r, phi_l), speed, integral, excess = carry
+            speed, integral, excess = list(speed), list(integral), list(excess)
+            for i in range(4):
+                error = ref[i] - speed[i]
+                integral[i] = jnp.clip(integral[i] + error * h, -z_max[i], z_max[i])
+                command = jnp.clip(ref[i] + self.kp * error + self.ki * integral[i], -c_max[i], c_max[i])
+                change = (command - speed[i]) * (1.0 - decay)  # first-order motor towards the command
+                excess[i] = jnp.maximum(excess[i], jnp.abs(change) - dw_max[i])
+                speed[i] = speed[i] + jnp.clip(change, -dw_max[i], dw_max[i])
+            v = 0.5 * r * (speed[2] + speed[3])
+            omega = 0.5 * r * (speed[2] - speed[3]) / b
+            x, y, theta = unicycle_step_xy(x, y, theta, v, omega, h)
+            pose = (qb1 + speed[0] * h, qb2 + speed[1] * h, x, y, theta, phi_r + speed[2] * h, phi_l + speed[3] * h)
+            return (pose, tuple(speed), tuple(integral), tuple(excess)), None
+
+        carry = (pose, tuple(speed), tuple(integral), excess)
+        (pose, speed, integral, excess), _ = jax.lax.scan(substep, carry, None, length=self.substeps)
+        qb1, qb2, x, y, theta, phi_r, phi_l = pose
+        q = jnp.stack([qb1, qb2, x, y, theta, phi_r, phi_l])
+        speed = jnp.stack(speed)
+        saturated = jnp.max(jnp.stack(excess)) > 0.0
+        return PlantState(q, speed, jnp.stack(integral)), PlantOutput(actuators_to_u(robot, speed), saturated)

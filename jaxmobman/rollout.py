@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import jax
@@ -53,12 +54,16 @@ def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario) 
     dt = scenario.dt
     plant_state = plant.init(robot, scenario.q0)
     ctrl_state = controller.init(robot, gains, scenario.q0, scenario.obstacles.shape[0])
+    # A controller with a ``measure`` gets the trigonometric terms of q computed once, at the end of
+    # the step that produced q, and carried over (see PaperController.step).
+    measure = getattr(controller, "measure", None)
 
     def body(carry, xi_dot_cmd):
-        ctrl_state, plant_state = carry
+        ctrl_state, plant_state, measured = carry
         q = plant_state.q
+        extra = {} if measure is None else {"arm": measured}
         ctrl_state, out = controller.step(
-            robot, gains, ctrl_state, q, xi_dot_cmd, scenario.obstacles, scenario.obstacle_mask, dt
+            robot, gains, ctrl_state, q, xi_dot_cmd, scenario.obstacles, scenario.obstacle_mask, dt, **extra
         )
         plant_state, pout = plant.step(robot, plant_state, out.u, dt)
         row = Trajectory(
@@ -79,9 +84,11 @@ def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario) 
             k_f=out.k_f,
             saturated=pout.saturated,
         )
-        return (ctrl_state, plant_state), row
+        measured = None if measure is None else measure(robot, plant_state.q)
+        return (ctrl_state, plant_state, measured), row
 
-    _, traj = jax.lax.scan(body, (ctrl_state, plant_state), scenario.joystick)
+    measured = None if measure is None else measure(robot, scenario.q0)
+    _, traj = jax.lax.scan(body, (ctrl_state, plant_state, measured), scenario.joystick)
     return traj
 
 
@@ -145,20 +152,49 @@ def pad_batch(tree: Any, size: int) -> Any:
 
 
 def chunk_runner(fn: Callable, chunk_size: int) -> Callable:
-    """Jit ``vmap(fn)`` for batches of exactly ``chunk_size`` scenarios, sharded over devices.
+    """Jit ``vmap(fn)`` for batches of exactly ``chunk_size`` scenarios, split over the local devices.
 
     ``fn(scenario) -> pytree`` is a single-scenario function. The chunk size is rounded up to a
-    multiple of the device count. Every chunk has the same shape, so it compiles once.
+    multiple of the device count. With D devices the chunk is cut into D equal slices and each
+    device runs the *same* compiled program on its own slice; the calls are asynchronous, so the
+    devices (one per core on CPU) work at once. Results come back as host NumPy arrays.
+
+    Running one program per slice, rather than one SPMD program over the whole chunk, is what
+    makes the results bitwise independent of the device count: a scenario meets the same machine
+    code in every configuration (an SPMD-partitioned program is compiled differently and differs
+    in the last bit now and then, which a closed loop can amplify). Every chunk has the same
+    shape, so it compiles once per device.
     """
-    sharding = scenario_sharding()
-    batched = jax.jit(jax.vmap(fn))
+    batched = _batched(fn)
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return lambda chunk: jax.tree_util.tree_map(np.asarray, batched(chunk))
+
+    compiled: list[bool] = []
 
     def run(chunk: Scenario):
-        if sharding is not None:
-            chunk = jax.device_put(chunk, sharding)
-        return batched(chunk)
+        n = chunk.batch_size
+        if n % len(devices):
+            raise ValueError(f"chunk of {n} scenarios: expected a multiple of the {len(devices)} devices")
+        step = n // len(devices)
+        # Every slice is placed before any device starts computing: a slice queued on device 0
+        # behind its own computation would hold the other devices back.
+        pieces = [jax.device_put(chunk[i * step : (i + 1) * step], d) for i, d in enumerate(devices)]
+        if not compiled:  # the first call compiles once per device: do it in parallel
+            with ThreadPoolExecutor(len(devices)) as pool:
+                parts = list(pool.map(batched, pieces))
+            compiled.append(True)
+        else:
+            parts = [batched(piece) for piece in pieces]
+        return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
 
     return run
+
+
+@functools.lru_cache(maxsize=32)
+def _batched(fn: Callable) -> Callable:
+    """``jit(vmap(fn))``, one per function object, so repeated calls reuse the compiled program."""
+    return jax.jit(jax.vmap(fn))
 
 
 def map_chunks(fn: Callable, scenarios: Scenario, chunk_size: int = 256, on_chunk: Callable | None = None) -> Any:
@@ -189,5 +225,5 @@ def trim(tree: Any, n: int) -> Any:
 def _round_chunk(chunk_size: int) -> int:
     if not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise ValueError(f"chunk_size = {chunk_size!r}: expected an integer >= 1")
-    devices = jax.device_count()
+    devices = jax.local_device_count()
     return -(-chunk_size // devices) * devices

@@ -55,7 +55,12 @@ def direction_speed_cap(jstar: jax.Array, direction: jax.Array, u_max: jax.Array
     This is the worst-case :math:`\dot\xi_{max}` "associated to :math:`u_{max}`" of the paper,
     evaluated at the current configuration and direction.
     """
-    per_unit = jnp.abs(jstar @ direction)  # (4,) input speed per m/s along direction
+    return speed_cap_from_rates(jstar @ direction, u_max, margin)
+
+
+def speed_cap_from_rates(rates: jax.Array, u_max: jax.Array, margin: jax.Array) -> jax.Array:
+    """:func:`direction_speed_cap` from the input rates (4,) per m/s along the direction, :math:`\bar J^\\star d`."""
+    per_unit = jnp.abs(rates)
     ratio = jnp.where(per_unit > 1e-9, margin * u_max / jnp.where(per_unit > 1e-9, per_unit, 1.0), jnp.inf)
     return jnp.min(ratio)
 

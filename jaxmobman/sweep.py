@@ -91,7 +91,8 @@ def run_sweep(
     resume: bool = False,
     progress: bool = True,
     log: Callable[[str], None] = print,
-) -> dict:
+    part: tuple[int, int] = (0, 1),
+) -> dict | None:
     """Run (or resume) a sweep, writing ``out/summary.json`` and ``out/metrics.npz``.
 
     Args:
@@ -101,9 +102,17 @@ def run_sweep(
       gains, robot: defaults when None.
       scenarios: a batch to run instead of drawing (e.g. loaded from a file), N >= config.n.
       resume: keep the finished chunks of an interrupted run with the same configuration.
+      part: ``(index, count)``: run only chunks ``index, index + count, ...`` (one part per host
+        or per process sharing ``out``, e.g. ``(jax.process_index(), jax.process_count())``).
+        Parts keep each other's chunks; the part that finds every chunk present writes the
+        results, and ``DIR/chunks/`` is then left in place for the others.
     Returns:
-      The summary dictionary (also written to ``summary.json``).
+      The summary dictionary (also written to ``summary.json``), or None for a part that
+      finished before the others.
     """
+    index, count = part
+    if not (isinstance(count, int) and count >= 1 and isinstance(index, int) and 0 <= index < count):
+        raise ValueError(f"part = {part!r}: expected (index, count) with 0 <= index < count")
     gains = Gains() if gains is None else gains
     robot = Robot() if robot is None else robot
     out = Path(out)
@@ -116,7 +125,7 @@ def run_sweep(
     manifest_path = chunks_dir / "manifest.json"
     if chunks_dir.exists():
         previous = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
-        if not resume:
+        if not resume and count == 1:
             shutil.rmtree(chunks_dir)
         elif previous.get("run_id") != run_id:
             raise ValueError(
@@ -132,14 +141,16 @@ def run_sweep(
     key = jax.random.key(config.seed)
     spans = list(iter_chunks(config.n, size))
     done = {p.name for p in chunks_dir.glob("chunk_*.npz")}
-    todo = [(a, b) for a, b in spans if _chunk_name(a, b) not in done]
-    if resume and len(todo) < len(spans):
-        log(f"resuming: {len(spans) - len(todo)} of {len(spans)} chunks already done")
+    mine = spans[index::count]
+    todo = [(a, b) for a, b in mine if _chunk_name(a, b) not in done]
+    if len(todo) < len(mine):
+        log(f"resuming: {len(mine) - len(todo)} of {len(mine)} chunks already done")
 
-    bar = _progress(len(spans), len(spans) - len(todo), progress)
+    bar = _progress(len(mine), len(mine) - len(todo), progress)
     t0 = time.perf_counter()
     steps_done = 0
     compile_s = None
+    t_steady, steps_steady = None, 0  # throughput after the first chunk (which includes compilation)
     for start, stop in todo:
         t_chunk = time.perf_counter()
         if scenarios is not None:
@@ -147,19 +158,31 @@ def run_sweep(
         else:
             chunk = random_scenarios(key, size, config.generator, robot, start=start)
         result = trim(run(chunk), stop - start)
+        now = time.perf_counter()
         if compile_s is None:
-            compile_s = time.perf_counter() - t_chunk
+            compile_s = now - t_chunk
+            t_steady = now
+        else:
+            steps_steady += (stop - start) * horizon
         arrays = {k: v for k, v in result._asdict().items()}
         atomic_write(chunks_dir / _chunk_name(start, stop), lambda f, a=arrays: np.savez(f, **a))
         steps_done += (stop - start) * horizon
-        elapsed = time.perf_counter() - t0
         if bar is not None:
-            bar.set_postfix_str(f"{steps_done / elapsed / 1e6:.2f} M steps/s")
+            rate = steps_steady / (now - t_steady) if steps_steady else steps_done / (now - t0)
+            bar.set_postfix_str(f"{rate / 1e6:.2f} M steps/s")
             bar.update(1)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
+    if steps_steady:
+        rate = steps_steady / (time.perf_counter() - t_steady)
+    else:
+        rate = steps_done / wall if steps_done else 0.0
 
+    missing = [s for s in spans if not (chunks_dir / _chunk_name(*s)).exists()]
+    if missing:
+        log(f"part {index}/{count} done; {len(missing)} of {len(spans)} chunks still to come from the other parts")
+        return None
     parts = [dict(np.load(chunks_dir / _chunk_name(a, b))) for a, b in spans]
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in Metrics._fields}
     summary = summarize(metrics)
@@ -174,14 +197,15 @@ def run_sweep(
         env_steps_this_run=steps_done,
         wall_s=wall,
         compile_s=compile_s if compile_s is not None else 0.0,
-        env_steps_per_s=steps_done / wall if steps_done else 0.0,
+        env_steps_per_s=rate,
         scenarios_file=config.scenarios_file,
         devices=jax.device_count(),
         version=_version(),
     )
     atomic_write(out / "metrics.npz", lambda f: np.savez(f, scenario=np.arange(config.n), **metrics))
     atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
-    shutil.rmtree(chunks_dir)
+    if count == 1:
+        shutil.rmtree(chunks_dir)
     return summary
 
 

@@ -51,8 +51,9 @@ def test_plant_tracks_commanded_speeds_and_integrates_wheels(x64):
     robot, plant = jm.Robot(), jm.KinematicPlant()
     state = plant.init(robot, jnp.zeros(7))
     u = jnp.asarray([0.2, -0.3, 0.25, 0.4])
+    step = jax.jit(plant.step, static_argnums=3)
     for _ in range(300):
-        state, out = plant.step(robot, state, u, 0.01)
+        state, out = step(robot, state, u, 0.01)
     np.testing.assert_allclose(out.u_applied, u, atol=1e-6)
     # Wheel angles are consistent with the distance rolled.
     r, b = float(robot.wheel_radius), float(robot.half_track)

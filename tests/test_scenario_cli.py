@@ -231,3 +231,17 @@ def test_resume_refuses_a_different_configuration(tmp_path, monkeypatch):
     (chunks / "manifest.json").write_text(json.dumps({"run_id": "someone-else"}))
     with pytest.raises(ValueError, match="different configuration"):
         sweep.run_sweep(cfg, tmp_path, resume=True, progress=False)
+
+
+def test_sweep_in_parts_equals_the_whole_sweep(tmp_path, capsys):
+    args = ["sweep", "--n", "10", "--horizon", "120", "--chunk-size", "3", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "whole")]) == 0
+    assert main([*args, "--part", "1/2", "--out", str(tmp_path / "parts")]) == 0
+    assert not (tmp_path / "parts" / "summary.json").exists()  # part 0 has not run yet
+    assert main([*args, "--part", "0/2", "--out", str(tmp_path / "parts")]) == 0
+    whole, parts = np.load(tmp_path / "whole" / "metrics.npz"), np.load(tmp_path / "parts" / "metrics.npz")
+    for name in whole.files:
+        np.testing.assert_array_equal(whole[name], parts[name], err_msg=name)
+    with pytest.raises(SystemExit):
+        main([*args, "--part", "2/2", "--out", str(tmp_path / "bad")])
+    assert "expected 0 <= I < P" in capsys.readouterr().err

@@ -1,0 +1,93 @@
+"""The fast (scalar-unrolled) controller against the matrix reference, and bitwise reproducibility."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmobman as jm
+from jaxmobman._util import ordered_sum
+from jaxmobman.control import ReferenceController
+from jaxmobman.kinematics import arm_terms, jbar_columns, weighted_pinv_rows
+from jaxmobman.potentials import PotentialParams, potential_terms, potentials
+from jaxmobman.scenario import GeneratorConfig
+
+PLANT = jm.KinematicPlant()
+
+
+def test_hand_derived_potential_gradients_match_autodiff(x64, rng):
+    robot = jm.Robot(arm_mount=(0.2, -0.05))
+    params = PotentialParams(jnp.asarray(0.6))
+    for _ in range(30):
+        q = rng.uniform(-2.6, 2.6, 7)  # some beyond the joint limits (the bowl's floor branch)
+        q[2:4] = rng.uniform(-1, 1, 2)
+        q = jnp.asarray(q)
+        obstacles = jnp.asarray(rng.uniform(-1.2, 1.2, (5, 2)))
+        mask = jnp.asarray(rng.uniform(size=5) < 0.8)
+        terms = potential_terms(robot, q, arm_terms(robot, q), obstacles, mask, params)
+        np.testing.assert_allclose(terms.values, potentials(robot, q, obstacles, mask, params), rtol=1e-12, atol=1e-12)
+        jac = jax.jacobian(potentials, argnums=1)(robot, q, obstacles, mask, params)
+        np.testing.assert_allclose(terms.gradient(), jac, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(terms.manipulability, jm.manipulability(robot, q), rtol=1e-12)
+
+
+def test_scalar_pinv_equals_matrix_pinv(x64, rng):
+    robot = jm.Robot()
+    for q in [np.zeros(7), np.r_[0.0, np.pi, np.zeros(5)], *rng.uniform(-3, 3, (20, 7))]:
+        q = jnp.asarray(q)
+        mx = jnp.asarray(rng.uniform(0.5, 2.0, 4))
+        rows = weighted_pinv_rows(jbar_columns(arm_terms(robot, q)), mx, 0.05, 0.05)
+        expected = jm.weighted_pinv(jm.jacobian_bar(robot, q), mx, 0.05, 0.05)
+        np.testing.assert_allclose(np.array(rows, dtype=float), expected, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("layout", ["uniform", "corridor"])
+def test_fast_controller_gives_the_reference_trajectories(x64, key, layout):
+    robot = jm.Robot()
+    gains = jm.Gains(Mx=(1.0, 2.0, 0.5, 1.5), K=(1.2, 0.8, 1.0, 1.1))
+    batch = jm.random_scenarios(key, 12, GeneratorConfig(horizon=800, layout=layout, aggressiveness=0.8))
+    fast = jm.batch_rollout(PLANT, jm.PaperController(), robot, gains, batch)
+    ref = jm.batch_rollout(PLANT, ReferenceController(), robot, gains, batch)
+    assert int(np.sum(np.asarray(ref.active) == 0)) > 100  # obstacle avoidance is exercised
+    for name in fast._fields:
+        a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))
+        if a.dtype.kind in "biu":
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=name)
+
+
+def test_ordered_sum_is_a_sum_and_independent_of_batching(rng):
+    x = jnp.asarray(rng.normal(size=(37, 5)).astype(np.float32))
+    np.testing.assert_allclose(ordered_sum(x), np.sum(np.asarray(x, np.float64), axis=0), rtol=1e-5)
+    per_column = jnp.stack([ordered_sum(x[:, j]) for j in range(5)])
+    np.testing.assert_array_equal(jax.vmap(ordered_sum, in_axes=1)(x), per_column)
+    assert float(ordered_sum(jnp.zeros((0,)))) == 0.0
+
+
+def _sweep(tmp_path, name, devices, chunk):
+    out = tmp_path / name
+    env = dict(os.environ, JAXMOBMAN_HOST_DEVICES=str(devices))
+    env.pop("XLA_FLAGS", None)
+    cmd = [sys.executable, "-m", "jaxmobman.cli", "sweep", "--n", "40", "--horizon", "400", "--seed", "5"]
+    cmd += ["--chunk-size", str(chunk), "--out", str(out), "--no-progress"]
+    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=600)
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "metrics.npz") as data:
+        return summary, {k: data[k] for k in data.files}
+
+
+def test_results_are_bitwise_independent_of_device_count_and_chunk_size(tmp_path):
+    s1, m1 = _sweep(tmp_path, "one", 1, 32)
+    s2, m2 = _sweep(tmp_path, "two", 2, 16)
+    assert (s1["devices"], s2["devices"]) == (1, 2)
+    assert m1.keys() == m2.keys()
+    for name in m1:
+        np.testing.assert_array_equal(m1[name], m2[name], err_msg=name)
+    for name in ("success_rate", "collision_rate", "tracking_rmse_mean", "min_clearance_p05", "alpha_mean"):
+        assert s1[name] == s2[name], name
