@@ -13,6 +13,14 @@ over the transition time :math:`t_{tf} - t_{ti}`:
 
 A switch during a transition takes the current blend as :math:`\mathcal P_{old}`, so the blend
 weights (and P) stay continuous whatever the sequence of switches.
+
+The choice of the active constraint is discrete, so its derivative with respect to the indicators
+(and through them the gains) is zero. With a ``temperature`` :math:`T` the step keeps the exact
+choice in the forward pass and gives it the gradient of a soft choice (straight-through): each
+hysteresis comparison becomes :math:`\sigma((\text{threshold} - \text{indicator})/T)` and the
+priority rule the probability that constraint i is the first wanting one,
+:math:`p_i = s_i \prod_{j \text{ before } i} (1 - s_j)`. Gain tuning uses it so the gradient
+sees that moving closer to a threshold moves a switch.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ class ArbitrationState(NamedTuple):
     active: jax.Array  # () int32, index of the active constraint
     blend_from: jax.Array  # (C,) weights of P_old, the blend in force when the transition began
     beta: jax.Array  # () transition progress beta in [0, 1] at this step
+    selection: jax.Array  # (C,) one-hot of ``active`` (carrying the soft gradient when relaxed)
 
 
 def init(dtype=jnp.float32) -> ArbitrationState:
@@ -45,6 +54,7 @@ def init(dtype=jnp.float32) -> ArbitrationState:
         active=jnp.asarray(MANIPULABILITY, jnp.int32),
         blend_from=one_hot,
         beta=jnp.ones((), dtype),
+        selection=one_hot,
     )
 
 
@@ -64,8 +74,7 @@ def select(wanting: jax.Array, priority: tuple[int, ...] = DEFAULT_PRIORITY) -> 
 def blend_weights(state: ArbitrationState) -> jax.Array:
     r"""Weights (C,) of each potential in :math:`\mathcal P(t)`: :math:`\beta^3 e_{new} + (1-\beta^3) w_{old}`."""
     b3 = state.beta**3
-    one_hot = jax.nn.one_hot(state.active, N_CONSTRAINTS, dtype=state.blend_from.dtype)
-    return b3 * one_hot + (1.0 - b3) * state.blend_from
+    return b3 * state.selection + (1.0 - b3) * state.blend_from
 
 
 def step(
@@ -76,6 +85,7 @@ def step(
     dt: float,
     transition_time: jax.Array,
     priority: tuple[int, ...] = DEFAULT_PRIORITY,
+    temperature: float | None = None,
 ) -> ArbitrationState:
     """One arbitration step: hysteresis, priority selection, transition bookkeeping.
 
@@ -86,6 +96,8 @@ def step(
       dt: control period [s].
       transition_time: () duration of a transition [s].
       priority: constraint indices, highest priority first (static).
+      temperature: None for the exact rule; a positive number (in the indicators' units) for the
+        straight-through soft gradient of the module docstring (static).
     """
     wanting = hysteresis(state.wanting, indicator, on, off).at[MANIPULABILITY].set(True)
     candidate = select(wanting, priority)
@@ -94,4 +106,20 @@ def step(
     # On a switch, beta restarts at 0, so this step's P equals the previous blend exactly.
     blend_from = jnp.where(switched, blend_weights(state._replace(beta=advanced)), state.blend_from)
     beta = jnp.where(switched, jnp.zeros_like(state.beta), advanced)
-    return ArbitrationState(wanting, candidate, blend_from, beta)
+    selection = jax.nn.one_hot(candidate, N_CONSTRAINTS, dtype=state.blend_from.dtype)
+    if temperature is not None:
+        soft = soft_selection(state.wanting, indicator, on, off, temperature, priority)
+        selection = selection + (soft - jax.lax.stop_gradient(soft))
+    return ArbitrationState(wanting, candidate, blend_from, beta, selection)
+
+
+def soft_selection(wanting, indicator, on, off, temperature: float, priority=DEFAULT_PRIORITY) -> jax.Array:
+    """Probabilities (C,) of each constraint being chosen, from sigmoid-relaxed hysteresis flags."""
+    threshold = jnp.where(wanting, off, on)
+    s = jax.nn.sigmoid((threshold - indicator) / temperature).at[MANIPULABILITY].set(1.0)
+    p = jnp.zeros_like(s)
+    none_before = jnp.ones((), s.dtype)
+    for index in priority:
+        p = p.at[index].set(s[index] * none_before)
+        none_before = none_before * (1.0 - s[index])
+    return p

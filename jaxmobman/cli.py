@@ -146,6 +146,36 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True, help="output folder")
     rp.add_argument("--gains", default=None, help="gains.json to use instead of the defaults")
 
+    tn = sub.add_parser(
+        "tune",
+        help="tune W, K and alpha_max by gradients through whole rollouts (or CMA-ES / random search)",
+        description="Tune the gains on a training set of random scenarios, keep the best on a validation "
+        "set, and evaluate them on a held-out set: writes DIR/gains.json and DIR/history.json as it goes, "
+        "then DIR/summary.json (held-out, exact metrics, tuned gains) and DIR/summary_defaults.json.",
+    )
+    tn.add_argument("--out", required=True, help="output folder")
+    tn.add_argument("--method", default="grad", choices=["grad", "cmaes", "random"], help="optimiser (default grad)")
+    tn.add_argument("--iterations", type=_positive_int("--iterations"), default=200, help="steps (default 200)")
+    tn.add_argument("--n-train", type=_positive_int("--n-train"), default=512, help="training scenarios (512)")
+    tn.add_argument("--n-val", type=_positive_int("--n-val"), default=256, help="validation scenarios (256)")
+    tn.add_argument("--n-test", type=_positive_int("--n-test"), default=2048, help="held-out scenarios (2048)")
+    tn.add_argument("--batch-size", type=_positive_int("--batch-size"), default=32, help="minibatch (default 32)")
+    tn.add_argument("--horizon", type=_positive_int("--horizon"), default=2000, help="steps per scenario (2000)")
+    tn.add_argument("--seed", type=int, default=0, help="seed of the scenario sets and the optimiser (default 0)")
+    tn.add_argument(
+        "--parameters",
+        default="W,K,alpha_max",
+        help="comma-separated tuned fields among W, K, alpha_max, transition_time, tau_min (default W,K,alpha_max)",
+    )
+    tn.add_argument("--learning-rate", type=float, default=0.05, help="peak Adam step on log-gains (grad)")
+    tn.add_argument("--popsize", type=_positive_int("--popsize"), default=8, help="candidates per generation")
+    tn.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10, help="default 10")
+    tn.add_argument(
+        "--patience", type=int, default=0, help="validations without improvement before stopping (0: never)"
+    )
+    tn.add_argument("--gains", default=None, help="gains.json to start from (default: the defaults)")
+    tn.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     bn = sub.add_parser(
         "bench",
         help="throughput of the batched rollout vs NumPy and a Python loop (benchmarks/throughput.py)",
@@ -169,7 +199,55 @@ def main(argv: list[str] | None = None) -> int:
         return _sweep(parser, args)
     if args.command == "bench":
         return _bench(parser, args)
+    if args.command == "tune":
+        return _tune(parser, args)
     return _reproduce(parser, args)
+
+
+def _tune(parser, args) -> int:
+    from jaxmobman import tuning
+
+    base = _load_gains(parser, args.gains)
+    try:
+        config = tuning.TuneConfig(
+            method=args.method,
+            iterations=args.iterations,
+            batch_size=min(args.batch_size, args.n_train),
+            n_train=args.n_train,
+            n_val=args.n_val,
+            horizon=args.horizon,
+            seed=args.seed,
+            parameters=tuple(p.strip() for p in args.parameters.split(",") if p.strip()),
+            learning_rate=args.learning_rate,
+            popsize=args.popsize,
+            validate_every=args.validate_every,
+            patience=args.patience,
+        )
+    except ValueError as exc:
+        parser.error(str(exc).replace("TuneConfig.", "--").replace("_", "-"))
+    out = _check_writable(parser, args.out)
+    print(
+        f"jaxmobman tune: {config.method}, {config.iterations} iterations, minibatches of {config.batch_size} "
+        f"from {config.n_train} training scenarios, {config.n_val} validation, {args.n_test} held-out -> {out}"
+    )
+    history = tuning.tune(config, out, base=base, progress=not args.no_progress)
+    best = history["best"]
+    print(
+        f"best validation loss {best['val_loss']:.4g} at iteration {best['iteration']} "
+        f"({history['rollouts']:,} training rollouts, {history['skipped_steps']} skipped steps)"
+    )
+    results = tuning.held_out(config, out, base=base, n_test=args.n_test)
+    from jaxmobman.metrics import format_summary
+
+    print("held-out, tuned gains:")
+    print(format_summary(results["tuned"]))
+    print(
+        f"held-out success rate: defaults {results['defaults']['success_rate']:.4f}, "
+        f"tuned {results['tuned']['success_rate']:.4f}; loss {results['defaults']['loss']:.4g} -> "
+        f"{results['tuned']['loss']:.4g}"
+    )
+    print(f"wrote {out / 'gains.json'}, {out / 'history.json'}, {out / 'summary.json'}")
+    return 0
 
 
 def _bench(parser, args) -> int:

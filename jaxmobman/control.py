@@ -313,14 +313,22 @@ class PaperController:
     Attributes:
       priority: constraint indices (see :data:`jaxmobman.potentials.CONSTRAINTS`), highest
         priority first. Static: a different order compiles a different controller.
+      switch_temperature: None (default) for the exact arbitration; a positive temperature gives
+        the discrete choice of the active constraint a straight-through soft gradient (forward
+        values unchanged; see :mod:`jaxmobman.arbitration`). Used by gain tuning.
     """
 
     priority: tuple[int, ...] = arbitration.DEFAULT_PRIORITY
+    switch_temperature: float | None = None
 
     def __post_init__(self):
         if sorted(self.priority) != list(range(N_CONSTRAINTS)):
             raise ValueError(
                 f"PaperController.priority = {self.priority}: expected a permutation of {tuple(range(N_CONSTRAINTS))}"
+            )
+        if self.switch_temperature is not None and not self.switch_temperature > 0:
+            raise ValueError(
+                f"PaperController.switch_temperature = {self.switch_temperature!r}: expected None or a number > 0"
             )
 
     def init(self, robot: Robot, gains: Gains, q0: jax.Array, n_obstacles: int) -> ControllerState:
@@ -427,7 +435,9 @@ class PaperController:
 
     def _arbitrate(self, gains: Gains, state: ControllerState, ind: jax.Array, dt: float):
         on, off = gains.thresholds()
-        arb = arbitration.step(state.arbitration, ind, on, off, dt, gains.transition_time, self.priority)
+        arb = arbitration.step(
+            state.arbitration, ind, on, off, dt, gains.transition_time, self.priority, self.switch_temperature
+        )
         return arb, arbitration.blend_weights(arb)
 
     @staticmethod

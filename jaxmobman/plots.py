@@ -153,3 +153,37 @@ def _finish(fig, path):
         fig.savefig(path, dpi=130)
         plt.close(fig)
     return fig
+
+
+_METHOD_COLOURS = {"grad": "tab:blue", "cmaes": "tab:red", "random": "tab:gray"}
+
+
+def tuning_curves_figure(histories: dict, path: str | Path | None = None):
+    """Validation loss and success rate (with its 95 % interval) against the training rollouts
+    spent, one curve per tuning run (``{label: history}`` as written to ``history.json``)."""
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for label, history in histories.items():
+        records = history["records"]
+        x = np.array([r["rollouts"] for r in records], float)
+        loss = np.array([r["val_loss"] for r in records])
+        best = np.minimum.accumulate(loss)
+        colour = _METHOD_COLOURS.get(history["config"]["method"])
+        ax1.plot(x, loss, ".", color=colour, alpha=0.35)
+        ax1.plot(x, best, "-", color=colour, label=f"{label} (best so far)")
+        success = np.array([r["val_success_rate"] for r in records])
+        lo = np.array([r["val_success_ci95"][0] for r in records])
+        hi = np.array([r["val_success_ci95"][1] for r in records])
+        ax2.plot(x, success, "-", color=colour, label=label)
+        ax2.fill_between(x, lo, hi, color=colour, alpha=0.12)
+    ax1.set_xscale("symlog", linthresh=100)
+    ax1.set_xlabel("training scenario rollouts")
+    ax1.set_ylabel("validation surrogate loss")
+    ax1.legend()
+    ax1.grid(alpha=0.3)
+    ax2.set_xscale("symlog", linthresh=100)
+    ax2.set_xlabel("training scenario rollouts")
+    ax2.set_ylabel("validation success rate (95 % interval)")
+    ax2.legend()
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    return _finish(fig, path)

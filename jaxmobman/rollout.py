@@ -50,7 +50,7 @@ class Trajectory(NamedTuple):
         return self.indicators[..., 0]
 
 
-def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario) -> Trajectory:
+def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario, checkpoint: bool = False) -> Trajectory:
     dt = scenario.dt
     plant_state = plant.init(robot, scenario.q0)
     ctrl_state = controller.init(robot, gains, scenario.q0, scenario.obstacles.shape[0])
@@ -88,6 +88,8 @@ def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario) 
         return (ctrl_state, plant_state, measured), row
 
     measured = None if measure is None else measure(robot, scenario.q0)
+    if checkpoint:  # reverse mode stores only each step's carry and recomputes the step
+        body = jax.checkpoint(body)
     _, traj = jax.lax.scan(body, (ctrl_state, plant_state, measured), scenario.joystick)
     return traj
 
@@ -154,10 +156,13 @@ def pad_batch(tree: Any, size: int) -> Any:
 def chunk_runner(fn: Callable, chunk_size: int) -> Callable:
     """Jit ``vmap(fn)`` for batches of exactly ``chunk_size`` scenarios, split over the local devices.
 
-    ``fn(scenario) -> pytree`` is a single-scenario function. The chunk size is rounded up to a
-    multiple of the device count. With D devices the chunk is cut into D equal slices and each
-    device runs the *same* compiled program on its own slice; the calls are asynchronous, so the
-    devices (one per core on CPU) work at once. Results come back as host NumPy arrays.
+    ``fn(scenario, *shared) -> pytree`` is a single-scenario function; the returned
+    ``run(chunk, *shared)`` maps it over the chunk with the ``shared`` arguments (gains, say)
+    the same for every scenario, so new values of them do not recompile. The chunk size is
+    rounded up to a multiple of the device count. With D devices the chunk is cut into D equal
+    slices and each device runs the *same* compiled program on its own slice; the calls are
+    asynchronous, so the devices (one per core on CPU) work at once. Results come back as host
+    NumPy arrays.
 
     Running one program per slice, rather than one SPMD program over the whole chunk, is what
     makes the results bitwise independent of the device count: a scenario meets the same machine
@@ -165,36 +170,39 @@ def chunk_runner(fn: Callable, chunk_size: int) -> Callable:
     in the last bit now and then, which a closed loop can amplify). Every chunk has the same
     shape, so it compiles once per device.
     """
-    batched = _batched(fn)
     devices = jax.local_devices()
-    if len(devices) == 1:
-        return lambda chunk: jax.tree_util.tree_map(np.asarray, batched(chunk))
-
     compiled: list[bool] = []
 
-    def run(chunk: Scenario):
+    def run(chunk: Scenario, *shared):
+        batched = _batched(fn, len(shared))
+        if len(devices) == 1:
+            return jax.tree_util.tree_map(np.asarray, batched(chunk, *shared))
         n = chunk.batch_size
         if n % len(devices):
             raise ValueError(f"chunk of {n} scenarios: expected a multiple of the {len(devices)} devices")
         step = n // len(devices)
         # Every slice is placed before any device starts computing: a slice queued on device 0
         # behind its own computation would hold the other devices back.
-        pieces = [jax.device_put(chunk[i * step : (i + 1) * step], d) for i, d in enumerate(devices)]
+        pieces = [
+            (jax.device_put(chunk[i * step : (i + 1) * step], d), *jax.device_put(shared, d))
+            for i, d in enumerate(devices)
+        ]
         if not compiled:  # the first call compiles once per device: do it in parallel
             with ThreadPoolExecutor(len(devices)) as pool:
-                parts = list(pool.map(batched, pieces))
+                parts = list(pool.map(lambda args: batched(*args), pieces))
             compiled.append(True)
         else:
-            parts = [batched(piece) for piece in pieces]
+            parts = [batched(*args) for args in pieces]
         return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
 
     return run
 
 
 @functools.lru_cache(maxsize=32)
-def _batched(fn: Callable) -> Callable:
-    """``jit(vmap(fn))``, one per function object, so repeated calls reuse the compiled program."""
-    return jax.jit(jax.vmap(fn))
+def _batched(fn: Callable, n_shared: int = 0) -> Callable:
+    """``jit(vmap(fn))`` over the first argument, one per function object, so repeated calls
+    reuse the compiled program."""
+    return jax.jit(jax.vmap(fn, in_axes=(0,) + (None,) * n_shared))
 
 
 def map_chunks(fn: Callable, scenarios: Scenario, chunk_size: int = 256, on_chunk: Callable | None = None) -> Any:

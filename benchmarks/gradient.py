@@ -1,0 +1,102 @@
+"""Cost of a gradient of the tuning loss against a forward rollout, and its memory with and without
+checkpointing (``python benchmarks/gradient.py [--n 1024 --horizon 2000 --out FILE]``).
+
+Measured in one process, float32, on one device (the train step is one program): the jitted
+forward loss over N scenarios, ``jax.value_and_grad`` of it through the checkpointed scan (what
+``jaxmobman tune`` uses) and through the plain scan. Memory is XLA's own account of each compiled
+program (``memory_analysis()``: temporaries plus arguments and outputs); compile time apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:
+    sys.path.insert(0, str(HERE.parent))
+
+
+def _mb(compiled) -> float | None:
+    stats = compiled.memory_analysis()
+    if stats is None:
+        return None
+    total = stats.temp_size_in_bytes + stats.argument_size_in_bytes + stats.output_size_in_bytes
+    return total / 2**20
+
+
+def run(n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print) -> dict:
+    import dataclasses
+
+    import jax
+
+    import jaxmobman as jm
+    from jaxmobman import tuning as tu
+    from jaxmobman.scenario import GeneratorConfig
+
+    robot, base = jm.Robot(), jm.Gains()
+    batch = jm.random_scenarios(jax.random.key(0), n, GeneratorConfig(horizon=horizon), robot)
+    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    problem = tu.Problem()
+    plain = dataclasses.replace(problem, checkpoint=False)
+    programs = {
+        "forward": jax.jit(lambda th, sc: tu.batch_loss(plain, robot, base, th, sc)),
+        "gradient_checkpointed": jax.jit(
+            jax.value_and_grad(lambda th, sc: tu.batch_loss(problem, robot, base, th, sc))
+        ),
+        "gradient_plain": jax.jit(jax.value_and_grad(lambda th, sc: tu.batch_loss(plain, robot, base, th, sc))),
+    }
+    record = {"benchmark": "gradient", "n": n, "horizon": horizon, "dtype": "float32"}
+    for name, fn in programs.items():
+        t0 = time.perf_counter()
+        compiled = fn.lower(theta, batch).compile()
+        compile_s = time.perf_counter() - t0
+        jax.block_until_ready(compiled(theta, batch))
+        best = min(_time(lambda c=compiled: jax.block_until_ready(c(theta, batch))) for _ in range(repeats))
+        record[name] = {"s": best, "compile_s": compile_s, "memory_mb": _mb(compiled)}
+        log(f"  {name}: {best:.2f} s (compile {compile_s:.1f} s), XLA memory {record[name]['memory_mb']:.0f} MB")
+    f = record["forward"]["s"]
+    record["ratio_gradient_vs_forward"] = record["gradient_checkpointed"]["s"] / f
+    record["ratio_plain_gradient_vs_forward"] = record["gradient_plain"]["s"] / f
+    record["memory_ratio_plain_vs_checkpointed"] = (
+        record["gradient_plain"]["memory_mb"] / record["gradient_checkpointed"]["memory_mb"]
+    )
+    log(
+        f"gradient / forward = {record['ratio_gradient_vs_forward']:.2f}x checkpointed, "
+        f"{record['ratio_plain_gradient_vs_forward']:.2f}x plain; memory plain / checkpointed = "
+        f"{record['memory_ratio_plain_vs_checkpointed']:.1f}x"
+    )
+    return record
+
+
+def _time(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="benchmarks/gradient.py", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--n", type=int, default=1024)
+    parser.add_argument("--horizon", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--out", default="runs/bench_gradient.json")
+    args = parser.parse_args(argv)
+    for name in ("n", "horizon", "repeats"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} = {getattr(args, name)}: expected an integer >= 1")
+    print(f"gradient benchmark: N = {args.n}, T = {args.horizon}, float32, one device")
+    record = run(args.n, args.horizon, args.repeats)
+    from jaxmobman._util import atomic_write
+
+    out = Path(args.out)
+    atomic_write(out, lambda f: f.write(json.dumps(record, indent=2).encode()))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,596 @@
+r"""Gain tuning: a smooth surrogate loss of whole rollouts, optax on its gradient, gradient-free baselines.
+
+The data flow ends here: ``robot + scenario -> controller -> plant -> rollout -> metrics -> loss
+-> optimizer``.
+
+**Parameters.** :data:`DEFAULT_PARAMETERS` (W, K, alpha_max) and optionally those of
+:data:`OPTIONAL_PARAMETERS` (``transition_time``, the beta^3 transition; ``tau_min``, the
+set-point filter's smallest time constant) are tuned through their logarithm, so every step keeps
+them positive: ``gain = exp(theta)``. The switching thresholds are not tuned (their ordering
+constraints on < off <= influence would need a constrained parametrisation).
+
+**Surrogate loss** (:func:`scenario_loss`, per scenario, averaged over a batch):
+
+.. math::
+   L = w_e \overline{\|e\|^2}/e_0^2 + w_c\,\overline{h(c_m - c)^2}/c_m^2
+       + w_j\,\overline{h(j_m - m_j)^2}/j_m^2 + w_u\,\overline{h(r - r_m)^2}/(1 - r_m)^2
+       + w_s\,(1 - \text{speed ratio})
+
+with :math:`h(x) = T \log(1 + e^{x/T})` a smooth hinge of temperature T (:class:`LossConfig`),
+e the tracking error against the filtered set-point, c the platform clearance, m_j the joint
+margins, r the largest |u_i|/u_max,i asked of the actuators before the last guard, the overlines
+means over the trajectory. The hinges are the relaxation of the pass/fail tests of the exact
+metrics (collision, joint-limit violation, actuator limit): they carry a gradient before a
+constraint is violated. Hard decisions inside the rollout keep their exact forward values. The
+minima and clips of the controller (alpha = min(alpha_scale, alpha_max), the guard, K_f) have
+informative one-sided derivatives and are left exact. The arbitration's choice of the active
+constraint has a zero derivative (the gradient holds the switch times fixed);
+``LossConfig.switch_temperature`` gives it the straight-through soft gradient of
+:mod:`jaxmobman.arbitration`, off by default because it explodes through the closed loop over
+long horizons (figures in :class:`LossConfig`). Evaluation always uses the exact metrics of
+:mod:`jaxmobman.metrics`.
+
+**Optimisers.** :func:`tune` runs ``method="grad"`` (optax Adam with warm-up and cosine decay,
+gradient clipping, minibatches drawn from a training set, reverse mode through a checkpointed
+scan), ``"cmaes"`` (the ``cma`` library) or ``"random"`` (log-uniform search around the defaults),
+all on the same training and validation sets, and counts the scenario rollouts each spends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxmobman._util import atomic_write, ordered_mean, ordered_sum, safe_norm
+from jaxmobman.control import Gains, PaperController
+from jaxmobman.metrics import Metrics, scenario_metrics, summarize
+from jaxmobman.plant import KinematicPlant
+from jaxmobman.robot import Robot
+from jaxmobman.rollout import Trajectory, _rollout, _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
+from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
+
+#: Tuned by default.
+DEFAULT_PARAMETERS = ("W", "K", "alpha_max")
+#: May be added with ``parameters=``.
+OPTIONAL_PARAMETERS = ("transition_time", "tau_min")
+METHODS = ("grad", "cmaes", "random")
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Weights, scales and temperatures of the surrogate loss (see the module docstring).
+
+    Attributes:
+      tracking_scale: [m] e_0, the tracking error that costs 1.
+      clearance_margin: [m] c_m, clearance below which the platform is penalised.
+      joint_margin: [rad] j_m, joint margin below which an arm joint is penalised.
+      actuator_margin: r_m, fraction of u_max above which commands are penalised.
+      hinge_temperature: T of the smooth hinge, as a fraction of each margin.
+      switch_temperature: [indicator units] straight-through temperature of the arbitration, or
+        None (default) for its exact zero derivative. Measured on 256 training scenarios of
+        2000 steps: the straight-through gradient is fed back through the closed loop and
+        explodes (99th percentile of max |dL/dtheta| 1.5e16 at 0.2, 9e11 at 0.05, against 44
+        for the exact gradient), so it is off by default.
+      w_tracking, w_clearance, w_joint, w_actuator, w_speed: the weights.
+    """
+
+    tracking_scale: float = 0.01
+    clearance_margin: float = 0.1
+    joint_margin: float = 0.3
+    actuator_margin: float = 0.95
+    hinge_temperature: float = 0.1
+    switch_temperature: float | None = None
+    w_tracking: float = 1.0
+    w_clearance: float = 20.0
+    w_joint: float = 5.0
+    w_actuator: float = 1.0
+    w_speed: float = 1.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "switch_temperature" and value is None:
+                continue
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"LossConfig.{f.name} = {value!r}: expected a finite number >= 0")
+        for name in ("tracking_scale", "clearance_margin", "joint_margin", "hinge_temperature"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LossConfig.{name} = {getattr(self, name)!r}: expected > 0")
+        if not 0 < self.actuator_margin < 1:
+            raise ValueError(f"LossConfig.actuator_margin = {self.actuator_margin!r}: expected in (0, 1)")
+
+
+def _hinge(x: jax.Array, scale: float, temperature: float) -> jax.Array:
+    """Smooth (x)_+ / scale with temperature ``temperature * scale``, squared."""
+    t = temperature * scale
+    return (t * jax.nn.softplus(x / t) / scale) ** 2
+
+
+def scenario_loss(traj: Trajectory, config: LossConfig) -> jax.Array:
+    """The surrogate loss () of one trajectory (module docstring)."""
+    err2 = jnp.sum((traj.xi_ref - traj.xi) ** 2, axis=-1)
+    tracking = ordered_mean(err2) / config.tracking_scale**2
+    t = config.hinge_temperature
+    clearance = ordered_mean(_hinge(config.clearance_margin - traj.clearance, config.clearance_margin, t))
+    margins = traj.indicators[:, 1:3]
+    joint = ordered_mean(jnp.sum(_hinge(config.joint_margin - margins, config.joint_margin, t), axis=-1))
+    room = 1.0 - config.actuator_margin
+    actuator = ordered_mean(_hinge(traj.u_ratio_raw - config.actuator_margin, room, t))
+    raw = ordered_sum(safe_norm(traj.xi_dot_raw))
+    filt = ordered_sum(safe_norm(traj.xi_dot_f))  # finite gradient at rest
+    slowed = jnp.where(raw > 0, 1.0 - filt / jnp.where(raw > 0, raw, 1.0), 0.0)
+    return (
+        config.w_tracking * tracking
+        + config.w_clearance * clearance
+        + config.w_joint * joint
+        + config.w_actuator * actuator
+        + config.w_speed * slowed
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------------
+
+
+def check_parameters(parameters: tuple[str, ...]) -> tuple[str, ...]:
+    allowed = DEFAULT_PARAMETERS + OPTIONAL_PARAMETERS
+    unknown = [p for p in parameters if p not in allowed]
+    if unknown or not parameters or len(set(parameters)) != len(parameters):
+        raise ValueError(f"parameters = {parameters!r}: expected distinct names among {allowed}")
+    return tuple(parameters)
+
+
+def gains_to_theta(gains: Gains, parameters: tuple[str, ...]) -> dict[str, jax.Array]:
+    """The log-parameters of ``gains`` (the optimiser's variables)."""
+    return {name: jnp.log(getattr(gains, name)) for name in parameters}
+
+
+def theta_to_gains(base: Gains, theta: dict[str, jax.Array]) -> Gains:
+    """``base`` with the tuned fields set to ``exp(theta)`` (traceable)."""
+    return dataclasses.replace(base, **{name: jnp.exp(value) for name, value in theta.items()})
+
+
+def flatten_theta(theta: dict[str, Any], parameters: tuple[str, ...]) -> np.ndarray:
+    return np.concatenate([np.ravel(np.asarray(theta[p], np.float64)) for p in parameters])
+
+
+def unflatten_theta(x: np.ndarray, template: dict[str, Any], parameters: tuple[str, ...]) -> dict[str, jax.Array]:
+    out, i = {}, 0
+    for p in parameters:
+        shape = np.shape(template[p])
+        size = int(np.prod(shape))
+        out[p] = jnp.asarray(np.reshape(x[i : i + size], shape), dtype=jnp.asarray(template[p]).dtype)
+        i += size
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Loss over a batch, its gradient, and the exact validation
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What the loss of a gain vector depends on besides the scenarios (static, hashable)."""
+
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    plant: KinematicPlant = dataclasses.field(default_factory=KinematicPlant)
+    priority: tuple[int, ...] = PaperController.priority
+    checkpoint: bool = True
+
+    @property
+    def controller(self) -> PaperController:
+        return PaperController(self.priority, self.loss.switch_temperature)
+
+
+def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario) -> jax.Array:
+    """Mean surrogate loss of gains ``exp(theta)`` over a batch of scenarios."""
+    gains = theta_to_gains(base, theta)
+
+    def one(sc):
+        return scenario_loss(
+            _rollout(problem.plant, problem.controller, robot, gains, sc, problem.checkpoint), problem.loss
+        )
+
+    return jnp.mean(jax.vmap(one)(scenarios))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario):
+    """``(loss, d loss / d theta)`` of a batch (jitted; compiles once per batch shape)."""
+    return jax.value_and_grad(lambda th: batch_loss(problem, robot, base, th, scenarios))(theta)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def population_loss(problem: Problem, robot: Robot, base: Gains, thetas: dict, scenarios: Scenario) -> jax.Array:
+    """Losses (P,) of P candidate parameter sets (leading axis of every leaf) on one batch."""
+    fwd = dataclasses.replace(problem, checkpoint=False)
+    return jax.vmap(lambda th: batch_loss(fwd, robot, base, th, scenarios))(thetas)
+
+
+def _split(tree: Any, parts: int) -> list:
+    n = jax.tree.leaves(tree)[0].shape[0]
+    step = n // parts
+    return [jax.tree.map(lambda x, i=i: x[i * step : (i + 1) * step], tree) for i in range(parts)]
+
+
+def split_loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, parts: int):
+    """:func:`loss_and_grad` of the batch cut into ``parts`` equal slices spread over the local
+    devices (concurrently), then averaged. The cut does not depend on the device count, so
+    neither do the results; with one device the slices run one after the other."""
+    if parts == 1:
+        return loss_and_grad(problem, robot, base, theta, scenarios)
+    devices = jax.local_devices()
+    pieces = [jax.device_put(s, devices[i % len(devices)]) for i, s in enumerate(_split(scenarios, parts))]
+    thetas = [jax.device_put(theta, devices[i % len(devices)]) for i in range(parts)]
+    results = [loss_and_grad(problem, robot, base, th, s) for th, s in zip(thetas, pieces)]
+    results = jax.device_get(results)
+    loss = sum(r[0] for r in results) / parts
+    grad = jax.tree.map(lambda *g: sum(g) / parts, *(r[1] for r in results))
+    return jnp.asarray(loss), jax.tree.map(jnp.asarray, grad)
+
+
+def split_population_loss(problem, robot, base, thetas: dict, scenarios: Scenario, parts: int) -> np.ndarray:
+    """:func:`population_loss` with the candidates cut into ``parts`` slices over the devices."""
+    n = jax.tree.leaves(thetas)[0].shape[0]
+    if parts == 1 or n % parts:
+        return np.asarray(population_loss(problem, robot, base, thetas, scenarios))
+    devices = jax.local_devices()
+    pieces = [jax.device_put(th, devices[i % len(devices)]) for i, th in enumerate(_split(thetas, parts))]
+    batches = [jax.device_put(scenarios, devices[i % len(devices)]) for i in range(parts)]
+    results = [population_loss(problem, robot, base, th, sc) for th, sc in zip(pieces, batches)]
+    return np.concatenate([np.asarray(r) for r in results])
+
+
+def _validation_fn(problem: Problem, robot: Robot, dt: float) -> Callable:
+    exact = PaperController(problem.priority)
+
+    def fn(sc: Scenario, gains: Gains):
+        traj = _rollout(problem.plant, exact, robot, gains, sc)
+        return scenario_metrics(robot, traj, dt), scenario_loss(traj, problem.loss)
+
+    return fn
+
+
+def evaluate(
+    problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, chunk_size: int = 256, runner=None
+) -> dict:
+    """Exact metrics summary (as in ``summary.json``) and mean surrogate loss of ``gains`` on a set."""
+    run = runner or chunk_runner(_validation_fn(problem, robot, scenarios.dt), _round_chunk(chunk_size))
+    size = _round_chunk(chunk_size)
+    metrics, losses = [], []
+    for start, stop in iter_chunks(scenarios.batch_size, size):
+        m, loss = trim(run(pad_batch(scenarios[start:stop], size), gains), stop - start)
+        metrics.append(m)
+        losses.append(loss)
+    merged = Metrics(*(np.concatenate(xs) for xs in zip(*metrics)))
+    summary = summarize(merged)
+    summary["loss"] = float(np.mean(np.concatenate(losses)))
+    return summary
+
+
+# --------------------------------------------------------------------------------------------------
+# The tuning loop
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """A tuning run (every field is recorded in ``history.json``).
+
+    Attributes:
+      method: "grad", "cmaes" or "random".
+      iterations: optimiser steps (grad), generations (cmaes) or candidate batches (random).
+      batch_size: training scenarios per loss evaluation (one minibatch).
+      n_train, n_val: sizes of the training and validation sets (drawn from ``seed``).
+      horizon: control steps per scenario.
+      seed: seed of the scenario sets and of the optimiser's randomness.
+      parameters: the tuned fields (module docstring).
+      learning_rate: peak Adam step on the log-parameters (grad).
+      clip_norm: global gradient-norm clip (grad).
+      popsize: candidates per generation or per random batch (cmaes, random).
+      sigma0: initial CMA-ES step / random-search spread, on the log-parameters.
+      validate_every: iterations between exact validations (and file writes).
+      patience: validations without improvement before early stopping (0: never stop early).
+      splits: each minibatch gradient (and each population) is computed in this many equal
+        slices spread over the local devices; a fixed count keeps results independent of the
+        number of devices.
+    """
+
+    method: str = "grad"
+    iterations: int = 200
+    batch_size: int = 32
+    n_train: int = 512
+    n_val: int = 256
+    horizon: int = 2000
+    seed: int = 0
+    parameters: tuple[str, ...] = DEFAULT_PARAMETERS
+    learning_rate: float = 0.05
+    clip_norm: float = 1.0
+    popsize: int = 8
+    sigma0: float = 0.3
+    validate_every: int = 10
+    patience: int = 0
+    splits: int = 2
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"TuneConfig.method = {self.method!r}: expected one of {METHODS}")
+        for name in ("iterations", "batch_size", "n_train", "n_val", "horizon", "popsize", "validate_every", "splits"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"TuneConfig.{name} = {value!r}: expected an integer >= 1")
+        if self.batch_size > self.n_train:
+            raise ValueError(f"TuneConfig.batch_size = {self.batch_size}: expected <= n_train = {self.n_train}")
+        if self.batch_size % self.splits:
+            raise ValueError(
+                f"TuneConfig.batch_size = {self.batch_size}: expected a multiple of splits = {self.splits}"
+            )
+        if not (isinstance(self.patience, int) and self.patience >= 0):
+            raise ValueError(f"TuneConfig.patience = {self.patience!r}: expected an integer >= 0")
+        for name in ("learning_rate", "clip_norm", "sigma0"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"TuneConfig.{name} = {value!r}: expected a finite number > 0")
+        object.__setattr__(self, "parameters", check_parameters(tuple(self.parameters)))
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["parameters"] = list(self.parameters)
+        return d
+
+
+def scenario_sets(config: TuneConfig, robot: Robot, generator: GeneratorConfig | None = None):
+    """Training and validation sets: disjoint index ranges of the scenario stream of ``seed``."""
+    generator = generator or GeneratorConfig(horizon=config.horizon)
+    key = jax.random.key(config.seed)
+    train = random_scenarios(key, config.n_train, generator, robot, start=0)
+    val = random_scenarios(key, config.n_val, generator, robot, start=config.n_train)
+    return train, val
+
+
+def tune(
+    config: TuneConfig,
+    out: str | Path,
+    robot: Robot | None = None,
+    base: Gains | None = None,
+    problem: Problem | None = None,
+    train: Scenario | None = None,
+    val: Scenario | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Tune the gains; write ``out/gains.json`` (best so far) and ``out/history.json`` as it goes.
+
+    The best gains are those of the lowest validation loss (exact rollouts, surrogate loss); the
+    exact metrics of each validation are in the history. Returns the final history record.
+    """
+    robot = Robot() if robot is None else robot
+    base = Gains() if base is None else base
+    problem = Problem() if problem is None else problem
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if train is None or val is None:
+        train, val = scenario_sets(config, robot)
+    theta = gains_to_theta(base, config.parameters)
+    rng = np.random.default_rng(config.seed)
+    runner = chunk_runner(_validation_fn(problem, robot, val.dt), _round_chunk(256))
+    history: dict[str, Any] = {
+        "config": config.to_dict(),
+        "loss_config": dataclasses.asdict(problem.loss),
+        "initial_gains": base.to_dict(),
+        "records": [],
+        "best": None,
+        "skipped_steps": 0,
+        "status": "running",
+    }
+    state = {"rollouts": 0, "best_loss": math.inf, "stale": 0, "t0": time.perf_counter()}
+
+    def validate(iteration: int, theta_now: dict, train_loss: float | None) -> bool:
+        gains = theta_to_gains(base, theta_now)
+        summary = evaluate(problem, robot, gains, val, runner=runner)
+        record = {
+            "iteration": iteration,
+            "rollouts": state["rollouts"],
+            "wall_s": time.perf_counter() - state["t0"],
+            "train_loss": train_loss,
+            "val_loss": summary["loss"],
+            "val_success_rate": summary["success_rate"],
+            "val_success_ci95": summary["success_ci95"],
+            "val_collision_rate": summary["collision_rate"],
+            "val_tracking_rmse_mean": summary["tracking_rmse_mean"],
+            "val_speed_ratio_mean": summary["speed_ratio_mean"],
+            "gains": {p: np.asarray(getattr(gains, p)).tolist() for p in config.parameters},
+        }
+        history["records"].append(record)
+        improved = math.isfinite(summary["loss"]) and summary["loss"] < state["best_loss"]
+        if improved:
+            state["best_loss"] = summary["loss"]
+            state["stale"] = 0
+            history["best"] = record
+            _write_gains(out / "gains.json", gains)
+        else:
+            state["stale"] += 1
+        _write_json(out / "history.json", history)
+        return config.patience > 0 and state["stale"] >= config.patience
+
+    validate(0, theta, None)
+    bar = _progress(config.iterations, progress, config.method)
+    step = {"grad": _grad_steps, "cmaes": _cmaes_steps, "random": _random_steps}[config.method]
+    stopped_early = step(config, problem, robot, base, theta, train, rng, state, history, validate, bar, log)
+    if bar is not None:
+        bar.close()
+    history["status"] = "stopped early" if stopped_early else "done"
+    history["rollouts"] = state["rollouts"]
+    _write_json(out / "history.json", history)
+    return history
+
+
+def held_out(
+    config: TuneConfig,
+    out: str | Path,
+    robot: Robot | None = None,
+    base: Gains | None = None,
+    problem: Problem | None = None,
+    n_test: int = 2048,
+) -> dict:
+    """Evaluate ``out/gains.json`` and the starting gains on a held-out set (exact metrics).
+
+    The held-out scenarios are the next ``n_test`` of the seed's stream after the training and
+    validation sets. Writes ``out/summary.json`` (tuned) and ``out/summary_defaults.json``.
+    """
+    robot = Robot() if robot is None else robot
+    base = Gains() if base is None else base
+    problem = Problem() if problem is None else problem
+    out = Path(out)
+    generator = GeneratorConfig(horizon=config.horizon)
+    test = random_scenarios(jax.random.key(config.seed), n_test, generator, robot, start=config.n_train + config.n_val)
+    tuned = Gains.load(out / "gains.json")
+    results = {}
+    for name, gains, file in (("defaults", base, "summary_defaults.json"), ("tuned", tuned, "summary.json")):
+        summary = evaluate(problem, robot, gains, test)
+        summary.update(seed=config.seed, tier="kinematic", horizon=config.horizon, gains=gains.to_dict(), n_test=n_test)
+        _write_json(out / file, summary)
+        results[name] = summary
+    return results
+
+
+def _minibatch(train: Scenario, rng: np.random.Generator, size: int) -> Scenario:
+    index = np.sort(rng.choice(train.batch_size, size=size, replace=False))
+    return train[jnp.asarray(index)]
+
+
+def _grad_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, log) -> bool:
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.1 * config.learning_rate,
+        peak_value=config.learning_rate,
+        warmup_steps=max(1, config.iterations // 10),
+        decay_steps=config.iterations,
+        end_value=0.05 * config.learning_rate,
+    )
+    optimizer = optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule))
+    opt_state = optimizer.init(theta)
+
+    @jax.jit
+    def apply(theta, opt_state, grad):
+        updates, opt_state = optimizer.update(grad, opt_state, theta)
+        return optax.apply_updates(theta, updates), opt_state
+
+    for it in range(1, config.iterations + 1):
+        batch = _minibatch(train, rng, config.batch_size)
+        loss, grad = split_loss_and_grad(problem, robot, base, theta, batch, config.splits)
+        state["rollouts"] += config.batch_size
+        finite = bool(jnp.isfinite(loss)) and all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grad))
+        if finite:
+            theta, opt_state = apply(theta, opt_state, grad)
+        else:
+            history["skipped_steps"] += 1
+            warnings.warn(f"tuning step {it}: non-finite loss or gradient; step skipped", RuntimeWarning, stacklevel=2)
+        if bar is not None:
+            bar.set_postfix_str(f"loss {float(loss):.4g}")
+            bar.update(1)
+        if it % config.validate_every == 0 or it == config.iterations:
+            if validate(it, theta, float(loss)):
+                return True
+    return False
+
+
+def _evaluate_population(config, problem, robot, base, template, xs, batch) -> np.ndarray:
+    thetas = [unflatten_theta(x, template, config.parameters) for x in xs]
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *thetas)
+    losses = np.asarray(split_population_loss(problem, robot, base, stacked, batch, config.splits), np.float64)
+    return np.where(np.isfinite(losses), losses, 1e12)
+
+
+def _cmaes_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, log) -> bool:
+    import cma
+
+    x0 = flatten_theta(theta, config.parameters)
+    es = cma.CMAEvolutionStrategy(
+        x0, config.sigma0, {"popsize": config.popsize, "seed": config.seed + 1, "verbose": -9, "maxiter": 10**9}
+    )
+    for it in range(1, config.iterations + 1):
+        xs = es.ask()
+        batch = _minibatch(train, rng, config.batch_size)
+        losses = _evaluate_population(config, problem, robot, base, theta, xs, batch)
+        state["rollouts"] += config.batch_size * len(xs)
+        es.tell(xs, losses.tolist())
+        mean = unflatten_theta(np.asarray(es.mean), theta, config.parameters)
+        if bar is not None:
+            bar.set_postfix_str(f"loss {float(np.min(losses)):.4g}")
+            bar.update(1)
+        if it % config.validate_every == 0 or it == config.iterations:
+            if validate(it, mean, float(np.mean(losses))):
+                return True
+    return False
+
+
+def _random_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, log) -> bool:
+    x0 = flatten_theta(theta, config.parameters)
+    best_x, best_loss = x0, math.inf
+    for it in range(1, config.iterations + 1):
+        xs = [x0 + rng.uniform(-1, 1, x0.shape) * 3.0 * config.sigma0 for _ in range(config.popsize)]
+        batch = _minibatch(train, rng, config.batch_size)
+        losses = _evaluate_population(config, problem, robot, base, theta, xs, batch)
+        state["rollouts"] += config.batch_size * len(xs)
+        i = int(np.argmin(losses))
+        if losses[i] < best_loss:  # best on its own minibatch; the validation decides what is kept
+            best_x, best_loss = xs[i], float(losses[i])
+        if bar is not None:
+            bar.set_postfix_str(f"loss {best_loss:.4g}")
+            bar.update(1)
+        if it % config.validate_every == 0 or it == config.iterations:
+            if validate(it, unflatten_theta(best_x, theta, config.parameters), float(np.mean(losses))):
+                return True
+    return False
+
+
+def _write_gains(path: Path, gains: Gains) -> None:
+    data = gains.to_dict()
+    if not all(np.all(np.isfinite(np.asarray(v))) for v in data.values()):
+        raise FloatingPointError(f"refusing to write non-finite gains to {path}: {data}")
+    _write_json(path, data)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    atomic_write(path, lambda f: f.write(json.dumps(data, indent=1).encode()))
+
+
+def _progress(total: int, enabled: bool, desc: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="it", desc=f"tune {desc}", dynamic_ncols=True)
+
+
+__all__ = [
+    "DEFAULT_PARAMETERS",
+    "METHODS",
+    "OPTIONAL_PARAMETERS",
+    "LossConfig",
+    "Problem",
+    "TuneConfig",
+    "batch_loss",
+    "evaluate",
+    "gains_to_theta",
+    "held_out",
+    "loss_and_grad",
+    "scenario_loss",
+    "scenario_sets",
+    "theta_to_gains",
+    "tune",
+]

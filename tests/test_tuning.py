@@ -1,0 +1,175 @@
+"""Gain tuning: gradients of the surrogate loss, the optimiser loop, the baselines, the CLI."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import jaxmobman as jm
+from jaxmobman import tuning as tu
+from jaxmobman.cli import main
+from jaxmobman.plots import tuning_curves_figure
+from jaxmobman.scenario import GeneratorConfig, Scenario
+
+EXACT = tu.Problem()  # exact arbitration derivative (the default)
+
+
+def _batch(key, n, horizon, **kw):
+    return jm.random_scenarios(key, n, GeneratorConfig(horizon=horizon, **kw))
+
+
+def test_check_grads_of_the_loss_on_short_rollouts(x64, key):
+    robot, base = jm.Robot(), jm.Gains()
+    batch = _batch(key, 3, 40)
+    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS + tu.OPTIONAL_PARAMETERS)
+    check_grads(lambda th: tu.batch_loss(EXACT, robot, base, th, batch), (theta,), order=1, modes=("rev",), eps=1e-6)
+
+
+def test_autodiff_matches_finite_differences_over_a_full_length_rollout(x64):
+    robot, base = jm.Robot(), jm.Gains()
+    # One 20 s scenario (2000 steps), operator active, obstacles far: no switch of the active
+    # constraint, so the loss is smooth in the gains.
+    t = np.arange(2000) * 0.01
+    joystick = np.stack([0.25 * np.cos(0.4 * t), 0.25 * np.sin(0.7 * t)], axis=1)
+    sc = Scenario(
+        joystick=jnp.asarray(joystick[None]),
+        obstacles=jnp.asarray([[[30.0, 30.0]]]),
+        obstacle_mask=jnp.ones((1, 1), bool),
+        q0=jnp.asarray([[0.4, 1.2, 0.0, 0.0, 0.3, 0.0, 0.0]]),
+    )
+    params = tu.DEFAULT_PARAMETERS + tu.OPTIONAL_PARAMETERS
+    theta = tu.gains_to_theta(base, params)
+    loss, grad = tu.loss_and_grad(EXACT, robot, base, theta, sc)
+    flat = tu.flatten_theta(theta, params)
+    g = tu.flatten_theta(grad, params)
+    f = jax.jit(lambda th: tu.batch_loss(EXACT, robot, base, th, sc))
+    eps = 1e-6
+    for i in range(flat.size):
+        e = np.zeros_like(flat)
+        e[i] = eps
+        up = float(f(tu.unflatten_theta(flat + e, theta, params)))
+        down = float(f(tu.unflatten_theta(flat - e, theta, params)))
+        fd = (up - down) / (2 * eps)
+        assert abs(fd - g[i]) <= 1e-3 * max(abs(fd), 1e-3 * abs(float(loss))), (i, fd, g[i])
+
+
+def test_straight_through_relaxation_keeps_the_forward_values(key):
+    robot, gains = jm.Robot(), jm.Gains()
+    batch = _batch(key, 4, 400, aggressiveness=0.9)
+    exact = jm.batch_rollout(jm.KinematicPlant(), jm.PaperController(), robot, gains, batch)
+    relaxed = jm.batch_rollout(jm.KinematicPlant(), jm.PaperController(switch_temperature=0.02), robot, gains, batch)
+    for a, b in zip(exact, relaxed):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="switch_temperature"):
+        jm.PaperController(switch_temperature=-1.0)
+
+
+def test_no_nan_gradient_at_singular_or_touching_states():
+    robot, base = jm.Robot(), jm.Gains()
+    q0 = jnp.asarray(
+        [
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],  # arm stretched: w_arm = 0
+            [0.0, np.pi, 0.0, 0.0, 0.0, 0.0, 0.0],  # arm folded
+            [2.5, -2.5, 0.0, 0.0, 0.0, 0.0, 0.0],  # at both joint limits
+            [0.5, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0],  # platform touching the obstacle
+        ]
+    )
+    obstacles = jnp.asarray([[[3.0, 3.0]], [[3.0, 3.0]], [[3.0, 3.0]], [[0.35, 0.0]]])
+    sc = Scenario(
+        joystick=jnp.tile(jnp.asarray([0.3, 0.1]), (4, 60, 1)),
+        obstacles=obstacles,
+        obstacle_mask=jnp.ones((4, 1), bool),
+        q0=q0,
+    )
+    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    loss, grad = tu.loss_and_grad(tu.Problem(), robot, base, theta, sc)
+    assert np.isfinite(float(loss))
+    assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grad))
+
+
+def test_train_step_compiles_once(key):
+    robot, base = jm.Robot(), jm.Gains()
+    problem = tu.Problem(loss=tu.LossConfig(w_speed=0.5))  # a problem no other test compiles
+    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    a, b = _batch(key, 4, 50), _batch(jax.random.key(7), 4, 50)
+    tu.loss_and_grad(problem, robot, base, theta, a)
+    size = tu.loss_and_grad._cache_size()
+    moved = jax.tree.map(lambda x: x + 0.1, theta)
+    tu.loss_and_grad(problem, robot, base, moved, b)
+    assert tu.loss_and_grad._cache_size() == size
+
+
+@pytest.mark.parametrize("method", ["grad", "cmaes", "random"])
+def test_tuning_lowers_the_held_out_loss(tmp_path, method):
+    config = tu.TuneConfig(
+        method=method, iterations=12, batch_size=16, n_train=32, n_val=32, horizon=300, validate_every=4, popsize=4
+    )
+    history = tu.tune(config, tmp_path, progress=False)
+    records = history["records"]
+    assert [r["iteration"] for r in records] == [0, 4, 8, 12]
+    assert records[-1]["rollouts"] == (12 * 16 if method == "grad" else 12 * 16 * 4)
+    results = tu.held_out(config, tmp_path, n_test=64)
+    assert results["tuned"]["loss"] < results["defaults"]["loss"]
+    saved = jm.Gains.load(tmp_path / "gains.json")  # loadable by `jaxmobman sweep --gains`
+    assert np.all(np.isfinite(np.asarray(saved.W)))
+    assert json.loads((tmp_path / "history.json").read_text())["status"] == "done"
+    tuning_curves_figure({method: history}, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
+
+
+def test_cli_tune_writes_gains_history_and_held_out_summaries(tmp_path, capsys):
+    args = ["tune", "--out", str(tmp_path), "--iterations", "2", "--n-train", "8", "--n-val", "8", "--n-test", "8"]
+    args += ["--batch-size", "4", "--horizon", "100", "--validate-every", "1", "--no-progress"]
+    assert main(args) == 0
+    assert "held-out success rate" in capsys.readouterr().out
+    for name in ("gains.json", "history.json", "summary.json", "summary_defaults.json"):
+        assert (tmp_path / name).exists(), name
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["n"] == 8 and 0.0 <= summary["success_rate"] <= 1.0
+    with pytest.raises(SystemExit):
+        main(["tune", "--out", str(tmp_path / "x"), "--parameters", "W,Mx"])
+    assert "parameters" in capsys.readouterr().err
+
+
+def test_non_finite_gradient_skips_the_step_and_never_writes_nan(tmp_path, monkeypatch):
+    def bad(problem, robot, base, theta, batch):
+        return jnp.asarray(jnp.nan), jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), theta)
+
+    monkeypatch.setattr(tu, "loss_and_grad", bad)
+    config = tu.TuneConfig(iterations=3, batch_size=4, n_train=8, n_val=8, horizon=50, validate_every=1)
+    with pytest.warns(RuntimeWarning, match="step skipped"):
+        history = tu.tune(config, tmp_path, progress=False)
+    assert history["skipped_steps"] == 3
+    assert jm.Gains.load(tmp_path / "gains.json").to_dict() == jm.Gains().to_dict()
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda d: d.pop("K"), "missing gains"),
+        (lambda d: d.update(W=[-1.0, 4.0]), "W"),
+        (lambda d: d.update(alpha_max=float("nan")), "alpha_max"),
+    ],
+)
+def test_tune_rejects_bad_gains_files(tmp_path, capsys, change, match):
+    data = jm.Gains().to_dict()
+    change(data)
+    path = tmp_path / "gains.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(SystemExit):
+        main(["tune", "--out", str(tmp_path / "out"), "--gains", str(path)])
+    assert match in capsys.readouterr().err
+
+
+def test_tune_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="method"):
+        tu.TuneConfig(method="adam")
+    with pytest.raises(ValueError, match="parameters"):
+        tu.TuneConfig(parameters=("W", "Mx"))
+    with pytest.raises(ValueError, match="batch_size"):
+        tu.TuneConfig(batch_size=64, n_train=32)
+    assert dataclasses.replace(tu.TuneConfig(), parameters=("W",)).parameters == ("W",)
