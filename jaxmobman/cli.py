@@ -174,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--patience", type=int, default=0, help="validations without improvement before stopping (0: never)"
     )
     tn.add_argument("--gains", default=None, help="gains.json to start from (default: the defaults)")
+    tn.add_argument("--resume", action="store_true", help="continue an interrupted run from DIR/checkpoint.pkl")
     tn.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     bn = sub.add_parser(
@@ -230,7 +231,10 @@ def _tune(parser, args) -> int:
         f"jaxmobman tune: {config.method}, {config.iterations} iterations, minibatches of {config.batch_size} "
         f"from {config.n_train} training scenarios, {config.n_val} validation, {args.n_test} held-out -> {out}"
     )
-    history = tuning.tune(config, out, base=base, progress=not args.no_progress)
+    try:
+        history = tuning.tune(config, out, base=base, progress=not args.no_progress, resume=args.resume)
+    except ValueError as exc:
+        parser.error(str(exc))
     best = history["best"]
     print(
         f"best validation loss {best['val_loss']:.4g} at iteration {best['iteration']} "

@@ -5,10 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
+import matplotlib.pyplot as plt  # no backend forced: Agg on a headless machine, inline in notebooks
 import numpy as np
 
 from jaxmobman.potentials import CONSTRAINTS, OBSTACLE
@@ -185,5 +182,79 @@ def tuning_curves_figure(histories: dict, path: str | Path | None = None):
     ax2.set_ylabel("validation success rate (95 % interval)")
     ax2.legend()
     ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def factorial_rates_figure(
+    rows: list[dict],
+    x: str,
+    series: str | None = None,
+    rates: tuple[str, ...] = ("success", "collision", "joint_limit_violation", "tracking_failure"),
+    path: str | Path | None = None,
+):
+    """Rates with their 95 % Wilson intervals against one factor of a :func:`~jaxmobman.sweep.factorial_sweep`
+    (one panel per rate, one line per value of ``series``)."""
+    fig, axes = plt.subplots(1, len(rates), figsize=(3.6 * len(rates), 3.4), squeeze=False)
+    groups = sorted({r[series] for r in rows}) if series else [None]
+    for ax, rate in zip(axes[0], rates):
+        for g in groups:
+            sel = sorted((r for r in rows if series is None or r[series] == g), key=lambda r: r[x])
+            xs = np.array([r[x] for r in sel], float)
+            ys = np.array([r["summary"][f"{rate}_rate"] for r in sel])
+            ci = np.array([r["summary"][f"{rate}_ci95"] for r in sel])
+            label = f"{series} = {g}" if series else None
+            ax.errorbar(xs, ys, yerr=[ys - ci[:, 0], ci[:, 1] - ys], marker="o", capsize=3, label=label)
+        ax.set_xlabel(x)
+        ax.set_title(f"{rate} rate")
+        ax.grid(alpha=0.3)
+    if series:
+        axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def metric_distributions_figure(metrics: dict, path: str | Path | None = None):
+    """Histograms of minimum clearance and mean alpha, and the share of time each constraint is
+    active, over the scenarios of a sweep (``metrics`` as returned by ``load_sweep``)."""
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(13, 3.6))
+    clearance = np.asarray(metrics["min_clearance"])
+    ax1.hist(np.clip(clearance, -0.2, 1.0), bins=60, color="tab:green", alpha=0.8)
+    ax1.axvline(0.0, color="k", lw=1)
+    ax1.set_xlabel("minimum clearance [m] (clipped to [-0.2, 1])")
+    ax1.set_ylabel("scenarios")
+    ax2.hist(np.asarray(metrics["alpha_mean"]), bins=60, color="tab:blue", alpha=0.8)
+    ax2.set_xlabel("mean alpha over the run")
+    frac = np.asarray(metrics["active_fraction"])
+    ax3.boxplot([frac[:, i] for i in range(frac.shape[1])], showfliers=False)
+    ax3.set_xticks(range(1, frac.shape[1] + 1), [c.replace("joint_limit_", "jl ") for c in CONSTRAINTS], fontsize=8)
+    ax3.set_ylabel("fraction of time active")
+    for ax in (ax1, ax2, ax3):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def scenario_gallery_figure(trajs, scenarios, robot=None, titles=None, columns: int = 3, path=None):
+    """Planar views of several replayed scenarios side by side (``trajs``: a batched Trajectory)."""
+    n = int(np.asarray(trajs.q).shape[0])
+    rows = -(-n // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(5 * columns, 4.6 * rows), squeeze=False)
+    for i, ax in enumerate(axes.ravel()):
+        if i >= n:
+            ax.axis("off")
+            continue
+        traj = type(trajs)(*(np.asarray(x)[i] for x in trajs))
+        title = titles[i] if titles is not None else f"scenario {i}"
+        planar_view_figure(
+            traj,
+            np.asarray(scenarios.obstacles)[i],
+            np.asarray(scenarios.obstacle_mask)[i],
+            robot=robot,
+            grid=1.0,
+            snapshots=4,
+            ax=ax,
+            title=title,
+        )
     fig.tight_layout()
     return _finish(fig, path)

@@ -10,6 +10,8 @@ a scenario file), so the results do not depend on the chunk size or the device c
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import json
 import shutil
@@ -71,6 +73,17 @@ def file_digest(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=16)
+def sweep_function(plant, controller, dt: float) -> Callable[[Scenario, Robot, Gains], Metrics]:
+    """``(scenario, robot, gains) -> Metrics``, one function object per (plant, controller, dt), so
+    every sweep with them reuses one compiled program whatever the robot and gains."""
+
+    def fn(scenario: Scenario, robot: Robot, gains: Gains) -> Metrics:
+        return scenario_metrics(robot, _rollout(plant, controller, robot, gains, scenario), dt)
+
+    return fn
 
 
 def metrics_function(plant, controller, robot: Robot, gains: Gains, dt: float) -> Callable[[Scenario], Metrics]:
@@ -137,7 +150,7 @@ def run_sweep(
 
     dt = scenarios.dt if scenarios is not None else config.generator.dt
     horizon = scenarios.horizon if scenarios is not None else config.generator.horizon
-    run = chunk_runner(metrics_function(plant, controller, robot, gains, dt), size)
+    run = chunk_runner(sweep_function(plant, controller, dt), size)
     key = jax.random.key(config.seed)
     spans = list(iter_chunks(config.n, size))
     done = {p.name for p in chunks_dir.glob("chunk_*.npz")}
@@ -157,7 +170,7 @@ def run_sweep(
             chunk = pad_batch(scenarios[start:stop], size)
         else:
             chunk = random_scenarios(key, size, config.generator, robot, start=start)
-        result = trim(run(chunk), stop - start)
+        result = trim(run(chunk, robot, gains), stop - start)
         now = time.perf_counter()
         if compile_s is None:
             compile_s = now - t_chunk
@@ -199,7 +212,8 @@ def run_sweep(
         compile_s=compile_s if compile_s is not None else 0.0,
         env_steps_per_s=rate,
         scenarios_file=config.scenarios_file,
-        devices=jax.device_count(),
+        generator=asdict(config.generator),
+        devices=jax.local_device_count(),
         version=_version(),
     )
     atomic_write(out / "metrics.npz", lambda f: np.savez(f, scenario=np.arange(config.n), **metrics))
@@ -236,4 +250,58 @@ def load_sweep(path: str | Path) -> tuple[dict, dict]:
     return summary, metrics
 
 
-__all__ = ["SweepConfig", "format_summary", "load_sweep", "metrics_function", "run_sweep"]
+def scenarios_at(seed: int, indices, generator: GeneratorConfig | None = None, robot: Robot | None = None) -> Scenario:
+    """The random scenarios of a sweep with ``seed`` at the given indices (to replay them)."""
+    generator = generator or GeneratorConfig()
+    key = jax.random.key(seed)
+    parts = [random_scenarios(key, 1, generator, robot, start=int(i)) for i in indices]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
+
+
+def factorial_sweep(
+    factors: dict[str, list],
+    n: int,
+    out: str | Path,
+    seed: int = 0,
+    base: GeneratorConfig | None = None,
+    gains: Gains | None = None,
+    progress: bool = False,
+) -> list[dict]:
+    """One sweep of ``n`` scenarios per combination of generator settings (a full factorial).
+
+    ``factors`` maps :class:`~jaxmobman.scenario.GeneratorConfig` fields to the values to try,
+    e.g. ``{"obstacle_fill": [0.25, 0.5, 1.0], "aggressiveness": [0.2, 0.8]}``. Each cell is
+    written to ``out/<field>=<value>,...`` (and resumed from there if interrupted). Returns one
+    row per cell: the settings and the cell's summary.
+    """
+    import itertools
+
+    base = base or GeneratorConfig()
+    names = list(factors)
+    for name in names:
+        if name not in {f.name for f in dataclasses.fields(GeneratorConfig)}:
+            raise ValueError(f"factorial_sweep: {name!r} is not a GeneratorConfig field")
+    rows = []
+    for values in itertools.product(*(factors[k] for k in names)):
+        settings = dict(zip(names, values))
+        generator = dataclasses.replace(base, **settings)
+        cell = Path(out) / ",".join(f"{k}={v}" for k, v in settings.items())
+        summary_path = cell / "summary.json"
+        if summary_path.exists():
+            summary = json.loads(summary_path.read_text())
+        else:
+            config = SweepConfig(n=n, seed=seed, generator=generator)
+            summary = run_sweep(config, cell, gains=gains, progress=progress, resume=True, log=lambda s: None)
+        rows.append({**settings, "summary": summary})
+    return rows
+
+
+__all__ = [
+    "SweepConfig",
+    "factorial_sweep",
+    "format_summary",
+    "load_sweep",
+    "metrics_function",
+    "run_sweep",
+    "scenarios_at",
+]

@@ -42,6 +42,7 @@ import dataclasses
 import functools
 import json
 import math
+import pickle
 import time
 import warnings
 from collections.abc import Callable
@@ -255,10 +256,12 @@ def split_population_loss(problem, robot, base, thetas: dict, scenarios: Scenari
     return np.concatenate([np.asarray(r) for r in results])
 
 
-def _validation_fn(problem: Problem, robot: Robot, dt: float) -> Callable:
+@functools.lru_cache(maxsize=16)
+def _validation_fn(problem: Problem, dt: float) -> Callable:
+    """``(scenario, robot, gains) -> (Metrics, loss)`` with the exact controller; one per problem."""
     exact = PaperController(problem.priority)
 
-    def fn(sc: Scenario, gains: Gains):
+    def fn(sc: Scenario, robot: Robot, gains: Gains):
         traj = _rollout(problem.plant, exact, robot, gains, sc)
         return scenario_metrics(robot, traj, dt), scenario_loss(traj, problem.loss)
 
@@ -269,11 +272,11 @@ def evaluate(
     problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, chunk_size: int = 256, runner=None
 ) -> dict:
     """Exact metrics summary (as in ``summary.json``) and mean surrogate loss of ``gains`` on a set."""
-    run = runner or chunk_runner(_validation_fn(problem, robot, scenarios.dt), _round_chunk(chunk_size))
+    run = runner or chunk_runner(_validation_fn(problem, scenarios.dt), _round_chunk(chunk_size))
     size = _round_chunk(chunk_size)
     metrics, losses = [], []
     for start, stop in iter_chunks(scenarios.batch_size, size):
-        m, loss = trim(run(pad_batch(scenarios[start:stop], size), gains), stop - start)
+        m, loss = trim(run(pad_batch(scenarios[start:stop], size), robot, gains), stop - start)
         metrics.append(m)
         losses.append(loss)
     merged = Metrics(*(np.concatenate(xs) for xs in zip(*metrics)))
@@ -372,11 +375,15 @@ def tune(
     val: Scenario | None = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    resume: bool = False,
 ) -> dict:
     """Tune the gains; write ``out/gains.json`` (best so far) and ``out/history.json`` as it goes.
 
     The best gains are those of the lowest validation loss (exact rollouts, surrogate loss); the
-    exact metrics of each validation are in the history. Returns the final history record.
+    exact metrics of each validation are in the history. At every validation the whole state of
+    the run (parameters, optimiser or CMA-ES state, random generator, history) is written
+    atomically to ``out/checkpoint.pkl``; ``resume=True`` continues from it, so an interrupted
+    run ends as if it had not been interrupted. Returns the final history record.
     """
     robot = Robot() if robot is None else robot
     base = Gains() if base is None else base
@@ -387,7 +394,7 @@ def tune(
         train, val = scenario_sets(config, robot)
     theta = gains_to_theta(base, config.parameters)
     rng = np.random.default_rng(config.seed)
-    runner = chunk_runner(_validation_fn(problem, robot, val.dt), _round_chunk(256))
+    runner = chunk_runner(_validation_fn(problem, val.dt), _round_chunk(256))
     history: dict[str, Any] = {
         "config": config.to_dict(),
         "loss_config": dataclasses.asdict(problem.loss),
@@ -397,7 +404,20 @@ def tune(
         "skipped_steps": 0,
         "status": "running",
     }
-    state = {"rollouts": 0, "best_loss": math.inf, "stale": 0, "t0": time.perf_counter()}
+    state = {"rollouts": 0, "best_loss": math.inf, "stale": 0, "elapsed": 0.0, "t0": time.perf_counter()}
+    loop: dict[str, Any] = {"it": 0}  # the method's own state, filled in by its loop
+    checkpoint = out / "checkpoint.pkl"
+    if resume and checkpoint.exists():
+        with open(checkpoint, "rb") as f:
+            saved = pickle.load(f)
+        if saved["config"] != config.to_dict() or saved["loss_config"] != dataclasses.asdict(problem.loss):
+            raise ValueError(
+                f"--resume: {checkpoint} belongs to a tuning run with another configuration; "
+                "rerun without --resume to start over"
+            )
+        rng, history, loop = saved["rng"], saved["history"], saved["loop"]
+        state.update(saved["state"], t0=time.perf_counter())
+        log(f"resuming {config.method} tuning at iteration {loop['it']} of {config.iterations}")
 
     def validate(iteration: int, theta_now: dict, train_loss: float | None) -> bool:
         gains = theta_to_gains(base, theta_now)
@@ -405,7 +425,7 @@ def tune(
         record = {
             "iteration": iteration,
             "rollouts": state["rollouts"],
-            "wall_s": time.perf_counter() - state["t0"],
+            "wall_s": state["elapsed"] + time.perf_counter() - state["t0"],
             "train_loss": train_loss,
             "val_loss": summary["loss"],
             "val_success_rate": summary["success_rate"],
@@ -425,17 +445,35 @@ def tune(
         else:
             state["stale"] += 1
         _write_json(out / "history.json", history)
+        loop["it"] = iteration
+        saved_state = dict(state, elapsed=state["elapsed"] + time.perf_counter() - state["t0"])
+        saved_state.pop("t0")
+        snapshot = {
+            "config": config.to_dict(),
+            "loss_config": dataclasses.asdict(problem.loss),
+            "rng": rng,
+            "history": history,
+            "state": saved_state,
+            "loop": jax.device_get(loop),
+        }
+        atomic_write(checkpoint, lambda f: pickle.dump(snapshot, f))
         return config.patience > 0 and state["stale"] >= config.patience
 
-    validate(0, theta, None)
+    if history["status"] in ("done", "stopped early"):
+        return history
+    if loop["it"] == 0:
+        validate(0, theta, None)
     bar = _progress(config.iterations, progress, config.method)
+    if bar is not None:
+        bar.update(loop["it"])
     step = {"grad": _grad_steps, "cmaes": _cmaes_steps, "random": _random_steps}[config.method]
-    stopped_early = step(config, problem, robot, base, theta, train, rng, state, history, validate, bar, log)
+    stopped_early = step(config, problem, robot, base, theta, train, rng, state, history, validate, bar, loop)
     if bar is not None:
         bar.close()
     history["status"] = "stopped early" if stopped_early else "done"
     history["rollouts"] = state["rollouts"]
     _write_json(out / "history.json", history)
+    atomic_write(checkpoint, lambda f: pickle.dump({**pickle.loads(checkpoint.read_bytes()), "history": history}, f))
     return history
 
 
@@ -468,12 +506,112 @@ def held_out(
     return results
 
 
+def compare_methods(
+    out: str | Path,
+    iterations: int = 120,
+    batch_size: int = 32,
+    popsize: int = 8,
+    budget_ratio: float = 5.0,
+    n_train: int = 512,
+    n_val: int = 256,
+    n_test: int = 2048,
+    horizon: int = 2000,
+    seed: int = 0,
+    validate_every: int = 10,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Gradient tuning against CMA-ES and random search on the same sets, held-out evaluation.
+
+    The gradient run takes ``iterations`` steps of ``batch_size``; the gradient-free methods get
+    ``budget_ratio`` times its rollouts. Each method's files go to ``out/<method>/``; writes
+    ``out/results.json`` (the held-out table, and how many rollouts the gradient run needed to
+    reach CMA-ES's best validation loss) and ``out/tuning_curves.png``. Returns the results.
+    """
+    from jaxmobman.plots import tuning_curves_figure
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    grad_rollouts = iterations * batch_size
+    generations = max(1, round(budget_ratio * grad_rollouts / (batch_size * popsize)))
+    common = dict(batch_size=batch_size, n_train=n_train, n_val=n_val, horizon=horizon, seed=seed, popsize=popsize)
+    every = max(1, validate_every // 2)
+    configs = {
+        "grad": TuneConfig(method="grad", iterations=iterations, validate_every=validate_every, **common),
+        "cmaes": TuneConfig(method="cmaes", iterations=generations, validate_every=every, **common),
+        "random": TuneConfig(method="random", iterations=generations, validate_every=every, **common),
+    }
+    histories, held = {}, {}
+    for name, config in configs.items():
+        log(f"== {name}: {config.iterations} iterations")
+        histories[name] = tune(config, out / name, progress=progress, log=log, resume=True)
+        held[name] = held_out(config, out / name, n_test=n_test)
+
+    keys = ("success_rate", "success_ci95", "collision_rate", "tracking_rmse_mean", "speed_ratio_mean", "loss")
+    table = {"defaults": {"rollouts": 0, **{k: held["grad"]["defaults"][k] for k in keys}}}
+    for name in configs:
+        table[name] = {"rollouts": histories[name]["rollouts"], **{k: held[name]["tuned"][k] for k in keys}}
+    target = min(r["val_loss"] for r in histories["cmaes"]["records"])
+    reached = [r["rollouts"] for r in histories["grad"]["records"] if r["val_loss"] <= target]
+    cmaes_total = histories["cmaes"]["rollouts"]
+    results = {
+        "table": table,
+        "n_test": n_test,
+        "horizon": horizon,
+        "comparison": {
+            "cmaes_best_val_loss": target,
+            "grad_best_val_loss": min(r["val_loss"] for r in histories["grad"]["records"]),
+            "grad_rollouts_to_reach_it": reached[0] if reached else None,
+            "cmaes_rollouts": cmaes_total,
+            "fraction_of_cmaes_rollouts": (reached[0] / cmaes_total) if reached else None,
+            "grad_held_out_loss_at_most_cmaes": table["grad"]["loss"] <= table["cmaes"]["loss"],
+            "grad_rollouts_over_cmaes_rollouts": histories["grad"]["rollouts"] / cmaes_total,
+        },
+    }
+    _write_json(out / "results.json", results)
+    tuning_curves_figure(histories, out / "tuning_curves.png")
+    return results
+
+
+def format_comparison(results: dict) -> str:
+    """The held-out table of :func:`compare_methods` as text."""
+    lines = [f"held-out set: {results['n_test']} scenarios x {results['horizon']} steps"]
+    lines.append(
+        f"{'gains':<10}{'rollouts':>10}{'success [95% CI]':>28}{'collision':>11}{'RMSE mm':>9}{'speed':>7}{'loss':>8}"
+    )
+    for name, row in results["table"].items():
+        lo, hi = row["success_ci95"]
+        lines.append(
+            f"{name:<10}{row['rollouts']:>10,}{row['success_rate']:>10.4f} [{lo:.4f}, {hi:.4f}]"
+            f"{row['collision_rate']:>11.4f}{1000 * row['tracking_rmse_mean']:>9.2f}"
+            f"{row['speed_ratio_mean']:>7.3f}{row['loss']:>8.4f}"
+        )
+    c = results["comparison"]
+    if c["grad_rollouts_to_reach_it"] is not None:
+        lines.append(
+            f"gradient tuning reached CMA-ES's best validation loss ({c['cmaes_best_val_loss']:.4f}) after "
+            f"{c['grad_rollouts_to_reach_it']:,} rollouts, {c['fraction_of_cmaes_rollouts']:.3f} of CMA-ES's "
+            f"{c['cmaes_rollouts']:,}"
+        )
+    else:
+        lines.append(
+            f"gradient tuning did not reach CMA-ES's best validation loss {c['cmaes_best_val_loss']:.4f} "
+            f"(its best: {c['grad_best_val_loss']:.4f})"
+        )
+    t = results["table"]
+    lines.append(
+        f"held-out loss: grad {t['grad']['loss']:.4f} with {t['grad']['rollouts']:,} rollouts, "
+        f"CMA-ES {t['cmaes']['loss']:.4f} with {t['cmaes']['rollouts']:,}"
+    )
+    return "\n".join(lines)
+
+
 def _minibatch(train: Scenario, rng: np.random.Generator, size: int) -> Scenario:
     index = np.sort(rng.choice(train.batch_size, size=size, replace=False))
     return train[jnp.asarray(index)]
 
 
-def _grad_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, log) -> bool:
+def _grad_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, loop) -> bool:
     schedule = optax.warmup_cosine_decay_schedule(
         init_value=0.1 * config.learning_rate,
         peak_value=config.learning_rate,
@@ -482,14 +620,15 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
         end_value=0.05 * config.learning_rate,
     )
     optimizer = optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule))
-    opt_state = optimizer.init(theta)
+    theta = loop.get("theta", theta)
+    opt_state = loop.get("opt_state") or optimizer.init(theta)
 
     @jax.jit
     def apply(theta, opt_state, grad):
         updates, opt_state = optimizer.update(grad, opt_state, theta)
         return optax.apply_updates(theta, updates), opt_state
 
-    for it in range(1, config.iterations + 1):
+    for it in range(loop["it"] + 1, config.iterations + 1):
         batch = _minibatch(train, rng, config.batch_size)
         loss, grad = split_loss_and_grad(problem, robot, base, theta, batch, config.splits)
         state["rollouts"] += config.batch_size
@@ -503,6 +642,7 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
             bar.set_postfix_str(f"loss {float(loss):.4g}")
             bar.update(1)
         if it % config.validate_every == 0 or it == config.iterations:
+            loop.update(theta=theta, opt_state=opt_state)
             if validate(it, theta, float(loss)):
                 return True
     return False
@@ -515,14 +655,14 @@ def _evaluate_population(config, problem, robot, base, template, xs, batch) -> n
     return np.where(np.isfinite(losses), losses, 1e12)
 
 
-def _cmaes_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, log) -> bool:
+def _cmaes_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, loop) -> bool:
     import cma
 
-    x0 = flatten_theta(theta, config.parameters)
-    es = cma.CMAEvolutionStrategy(
-        x0, config.sigma0, {"popsize": config.popsize, "seed": config.seed + 1, "verbose": -9, "maxiter": 10**9}
-    )
-    for it in range(1, config.iterations + 1):
+    es = loop.get("es")
+    if es is None:
+        options = {"popsize": config.popsize, "seed": config.seed + 1, "verbose": -9, "maxiter": 10**9}
+        es = cma.CMAEvolutionStrategy(flatten_theta(theta, config.parameters), config.sigma0, options)
+    for it in range(loop["it"] + 1, config.iterations + 1):
         xs = es.ask()
         batch = _minibatch(train, rng, config.batch_size)
         losses = _evaluate_population(config, problem, robot, base, theta, xs, batch)
@@ -533,15 +673,16 @@ def _cmaes_steps(config, problem, robot, base, theta, train, rng, state, history
             bar.set_postfix_str(f"loss {float(np.min(losses)):.4g}")
             bar.update(1)
         if it % config.validate_every == 0 or it == config.iterations:
+            loop.update(es=es)
             if validate(it, mean, float(np.mean(losses))):
                 return True
     return False
 
 
-def _random_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, log) -> bool:
+def _random_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, loop) -> bool:
     x0 = flatten_theta(theta, config.parameters)
-    best_x, best_loss = x0, math.inf
-    for it in range(1, config.iterations + 1):
+    best_x, best_loss = loop.get("best_x", x0), loop.get("best_loss", math.inf)
+    for it in range(loop["it"] + 1, config.iterations + 1):
         xs = [x0 + rng.uniform(-1, 1, x0.shape) * 3.0 * config.sigma0 for _ in range(config.popsize)]
         batch = _minibatch(train, rng, config.batch_size)
         losses = _evaluate_population(config, problem, robot, base, theta, xs, batch)
@@ -553,6 +694,7 @@ def _random_steps(config, problem, robot, base, theta, train, rng, state, histor
             bar.set_postfix_str(f"loss {best_loss:.4g}")
             bar.update(1)
         if it % config.validate_every == 0 or it == config.iterations:
+            loop.update(best_x=best_x, best_loss=best_loss)
             if validate(it, unflatten_theta(best_x, theta, config.parameters), float(np.mean(losses))):
                 return True
     return False
@@ -585,7 +727,9 @@ __all__ = [
     "Problem",
     "TuneConfig",
     "batch_loss",
+    "compare_methods",
     "evaluate",
+    "format_comparison",
     "gains_to_theta",
     "held_out",
     "loss_and_grad",

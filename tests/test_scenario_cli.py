@@ -187,11 +187,11 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
     def interrupted_runner(fn, size):
         run = real_runner(fn, size)
 
-        def wrapped(chunk):
+        def wrapped(chunk, *shared):
             calls.append(1)
             if len(calls) == 2:
                 raise KeyboardInterrupt  # killed half way, during the second chunk
-            return run(chunk)
+            return run(chunk, *shared)
 
         return wrapped
 
@@ -206,9 +206,9 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
     def counting_runner(fn, size):
         run = real_runner(fn, size)
 
-        def wrapped(chunk):
+        def wrapped(chunk, *shared):
             counted.append(1)
-            return run(chunk)
+            return run(chunk, *shared)
 
         return wrapped
 

@@ -173,3 +173,32 @@ def test_tune_config_errors_name_the_field():
     with pytest.raises(ValueError, match="batch_size"):
         tu.TuneConfig(batch_size=64, n_train=32)
     assert dataclasses.replace(tu.TuneConfig(), parameters=("W",)).parameters == ("W",)
+
+
+@pytest.mark.parametrize("method", ["grad", "cmaes"])
+def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method):
+    config = tu.TuneConfig(
+        method=method, iterations=6, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=2, popsize=4
+    )
+    whole = tu.tune(config, tmp_path / "whole", progress=False)
+    calls = {"n": 0}
+    real = tu.split_loss_and_grad if method == "grad" else tu.split_population_loss
+    name = "split_loss_and_grad" if method == "grad" else "split_population_loss"
+
+    def interrupted(*args):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(tu, name, interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        tu.tune(config, tmp_path / "parts", progress=False)
+    monkeypatch.setattr(tu, name, real)
+    assert json.loads((tmp_path / "parts" / "history.json").read_text())["status"] == "running"
+    resumed = tu.tune(config, tmp_path / "parts", progress=False, resume=True)
+    keys = ("iteration", "rollouts", "val_loss", "train_loss", "gains")
+    assert [[r[k] for k in keys] for r in resumed["records"]] == [[r[k] for k in keys] for r in whole["records"]]
+    assert (tmp_path / "parts" / "gains.json").read_text() == (tmp_path / "whole" / "gains.json").read_text()
+    with pytest.raises(ValueError, match="another configuration"):
+        tu.tune(dataclasses.replace(config, seed=1), tmp_path / "parts", progress=False, resume=True)

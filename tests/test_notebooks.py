@@ -1,0 +1,47 @@
+"""Every notebook runs top to bottom at a small size (errors fatal, with a timeout)."""
+
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
+
+SMALL = {
+    "success_statistics.ipynb": {
+        "JAXMOBMAN_NB_N": "48",
+        "JAXMOBMAN_NB_FACTORIAL_N": "16",
+        "JAXMOBMAN_NB_HORIZON": "200",
+    },
+    "gain_tuning.ipynb": {
+        "JAXMOBMAN_NB_ITERATIONS": "4",
+        "JAXMOBMAN_NB_BATCH": "4",
+        "JAXMOBMAN_NB_N_TRAIN": "8",
+        "JAXMOBMAN_NB_N_VAL": "8",
+        "JAXMOBMAN_NB_N_TEST": "16",
+        "JAXMOBMAN_NB_HORIZON": "100",
+    },
+}
+
+
+def test_every_notebook_is_listed_and_stored_without_outputs():
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == sorted(SMALL)
+    for name in SMALL:
+        nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+        assert any("parameters" in c.metadata.get("tags", []) for c in nb.cells), name
+        assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), name
+
+
+@pytest.mark.parametrize("name", sorted(SMALL))
+def test_notebook_runs_at_small_size(tmp_path, monkeypatch, name):
+    for key, value in SMALL[name].items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.setenv("JAXMOBMAN_NB_OUT", str(tmp_path))
+    monkeypatch.setenv("JAXMOBMAN_NB_TUNE_DIR", str(tmp_path))
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    client = NotebookClient(nb, timeout=240, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}})
+    client.execute()
+    images = sum(1 for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {}))
+    assert images >= 2, f"{name}: expected figures, got {images}"
