@@ -32,7 +32,7 @@ test: $(STAMP) lint
 
 ## The slow cases only.
 test-slow: $(STAMP)
-	$(BIN)/pytest -q -m slow
+	$(BIN)/pytest -q -m slow || [ $$? -eq 5 ]  # 5: no test is marked slow yet
 
 test-all: $(STAMP) lint
 	$(BIN)/pytest -q
