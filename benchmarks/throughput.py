@@ -72,14 +72,15 @@ def measure_jax(n: int, horizon: int, chunk: int, repeats: int) -> dict:
     import jax
 
     import jaxmobman as jm
-    from jaxmobman.rollout import _round_chunk
+    from jaxmobman.rollout import _batched, _round_chunk
     from jaxmobman.scenario import GeneratorConfig, random_scenarios
-    from jaxmobman.sweep import metrics_function
+    from jaxmobman.sweep import sweep_function
 
     robot, gains = jm.Robot(), jm.Gains()
     config = GeneratorConfig(horizon=horizon)
     size = _round_chunk(chunk)
-    fn = jax.jit(jax.vmap(metrics_function(jm.KinematicPlant(), jm.PaperController(), robot, gains, config.dt)))
+    # The very program a sweep runs: robot and gains are traced arguments, shared by the batch.
+    fn = _batched(sweep_function(jm.KinematicPlant(), jm.PaperController(), config.dt), 2)
     key = jax.random.key(0)
     chunks = [random_scenarios(key, size, config, robot, start=s) for s in range(0, n, size)]
     jax.block_until_ready(chunks)
@@ -88,17 +89,16 @@ def measure_jax(n: int, horizon: int, chunk: int, repeats: int) -> dict:
     for label, used in (("all_devices", devices), ("one_device", devices[:1])):
         per = size // len(used)
         t0 = time.perf_counter()
-        compiled = [fn.lower(jax.device_put(chunks[0][:per], d)).compile() for d in used]
+        shared = [jax.device_put((robot, gains), d) for d in used]
+        compiled = [fn.lower(jax.device_put(chunks[0][:per], d), *shared[i]).compile() for i, d in enumerate(used)]
         compile_s = time.perf_counter() - t0
         placed = [[jax.device_put(c[i * per : (i + 1) * per], d) for i, d in enumerate(used)] for c in chunks]
-        if len(used) == 1:
-            placed = [[jax.device_put(c, used[0])] for c in chunks]
-        jax.block_until_ready([compiled[i](x) for i, x in enumerate(placed[0])])  # warm-up
+        jax.block_until_ready([compiled[i](x, *shared[i]) for i, x in enumerate(placed[0])])  # warm-up
 
-        def run(compiled=compiled, placed=placed):
+        def run(compiled=compiled, placed=placed, shared=shared):
             # Chunk after chunk as the sweep does; the devices of one chunk run concurrently.
             for parts in placed:
-                jax.block_until_ready([compiled[i](x) for i, x in enumerate(parts)])
+                jax.block_until_ready([compiled[i](x, *shared[i]) for i, x in enumerate(parts)])
 
         wall = _best(run, repeats)
         result[label] = {"env_steps_per_s": len(chunks) * size * horizon / wall, "compile_s": compile_s}

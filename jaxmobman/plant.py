@@ -131,7 +131,7 @@ class KinematicPlant:
         decay = math.exp(-h / self.motor_tau)
         r, b = robot.wheel_radius, robot.half_track
         rated_speed, rated_accel = actuator_ratings(robot)
-        ref = [u[0], u[1], (u[2] + b * u[3]) / r, (u[2] - b * u[3]) / r]  # u_to_actuators
+        ref = u_to_actuators(robot, u)
         speed = [state.speed[i] for i in range(4)]
         integral = [state.integral[i] for i in range(4)]
         c_max = [self.drive_headroom * rated_speed[i] for i in range(4)]

@@ -205,9 +205,17 @@ def _batched(fn: Callable, n_shared: int = 0) -> Callable:
     return jax.jit(jax.vmap(fn, in_axes=(0,) + (None,) * n_shared))
 
 
-def map_chunks(fn: Callable, scenarios: Scenario, chunk_size: int = 256, on_chunk: Callable | None = None) -> Any:
+def map_chunks(
+    fn: Callable,
+    scenarios: Scenario,
+    chunk_size: int = 256,
+    on_chunk: Callable | None = None,
+    shared: tuple = (),
+) -> Any:
     """Apply the single-scenario ``fn`` to every scenario of a batch, ``chunk_size`` at a time.
 
+    ``fn(scenario, *shared)``: the ``shared`` arguments (robot, gains, ...) are the same for every
+    scenario and traced, so new values of them reuse the compiled program.
     Results are gathered to host NumPy arrays; the last chunk is padded and trimmed, so the result
     of scenario i does not depend on the chunk size or the device count.
     ``on_chunk(start, stop, result)`` is called after each chunk (progress, checkpoints).
@@ -218,7 +226,7 @@ def map_chunks(fn: Callable, scenarios: Scenario, chunk_size: int = 256, on_chun
     parts = []
     for start, stop in iter_chunks(n, size):
         chunk = pad_batch(scenarios[start:stop], size)
-        result = trim(run(chunk), stop - start)
+        result = trim(run(chunk, *shared), stop - start)
         parts.append(result)
         if on_chunk is not None:
             on_chunk(start, stop, result)

@@ -87,12 +87,9 @@ def sweep_function(plant, controller, dt: float) -> Callable[[Scenario, Robot, G
 
 
 def metrics_function(plant, controller, robot: Robot, gains: Gains, dt: float) -> Callable[[Scenario], Metrics]:
-    """The single-scenario function a sweep maps: scenario -> :class:`Metrics`."""
-
-    def fn(scenario: Scenario) -> Metrics:
-        return scenario_metrics(robot, _rollout(plant, controller, robot, gains, scenario), dt)
-
-    return fn
+    """The single-scenario function a sweep maps, with ``robot`` and ``gains`` fixed: scenario -> :class:`Metrics`."""
+    fn = sweep_function(plant, controller, dt)
+    return lambda scenario: fn(scenario, robot, gains)
 
 
 def run_sweep(

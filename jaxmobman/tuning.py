@@ -56,10 +56,10 @@ import optax
 
 from jaxmobman._util import atomic_write, ordered_mean, ordered_sum, safe_norm
 from jaxmobman.control import Gains, PaperController
-from jaxmobman.metrics import Metrics, scenario_metrics, summarize
+from jaxmobman.metrics import scenario_metrics, summarize
 from jaxmobman.plant import KinematicPlant
 from jaxmobman.robot import Robot
-from jaxmobman.rollout import Trajectory, _rollout, _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
+from jaxmobman.rollout import Trajectory, _rollout, map_chunks
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
 
 #: Tuned by default.
@@ -268,20 +268,11 @@ def _validation_fn(problem: Problem, dt: float) -> Callable:
     return fn
 
 
-def evaluate(
-    problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, chunk_size: int = 256, runner=None
-) -> dict:
+def evaluate(problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, chunk_size: int = 256) -> dict:
     """Exact metrics summary (as in ``summary.json``) and mean surrogate loss of ``gains`` on a set."""
-    run = runner or chunk_runner(_validation_fn(problem, scenarios.dt), _round_chunk(chunk_size))
-    size = _round_chunk(chunk_size)
-    metrics, losses = [], []
-    for start, stop in iter_chunks(scenarios.batch_size, size):
-        m, loss = trim(run(pad_batch(scenarios[start:stop], size), robot, gains), stop - start)
-        metrics.append(m)
-        losses.append(loss)
-    merged = Metrics(*(np.concatenate(xs) for xs in zip(*metrics)))
-    summary = summarize(merged)
-    summary["loss"] = float(np.mean(np.concatenate(losses)))
+    metrics, losses = map_chunks(_validation_fn(problem, scenarios.dt), scenarios, chunk_size, shared=(robot, gains))
+    summary = summarize(metrics)
+    summary["loss"] = float(np.mean(losses))
     return summary
 
 
@@ -394,7 +385,6 @@ def tune(
         train, val = scenario_sets(config, robot)
     theta = gains_to_theta(base, config.parameters)
     rng = np.random.default_rng(config.seed)
-    runner = chunk_runner(_validation_fn(problem, val.dt), _round_chunk(256))
     history: dict[str, Any] = {
         "config": config.to_dict(),
         "loss_config": dataclasses.asdict(problem.loss),
@@ -421,7 +411,7 @@ def tune(
 
     def validate(iteration: int, theta_now: dict, train_loss: float | None) -> bool:
         gains = theta_to_gains(base, theta_now)
-        summary = evaluate(problem, robot, gains, val, runner=runner)
+        summary = evaluate(problem, robot, gains, val)
         record = {
             "iteration": iteration,
             "rollouts": state["rollouts"],
