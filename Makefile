@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= runs
 
-.PHONY: demo test test-slow test-all lint format reproduce bench clean
+.PHONY: demo test test-slow test-all lint format reproduce bench bench-dynamics clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,13 +26,17 @@ reproduce: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/jaxmobman bench --out $(OUT)/bench.json
 
+## Throughput of the dynamics tiers: MJX vs C MuJoCo vs open-loop mujoco.rollout (runs/bench_dynamics.json).
+bench-dynamics: $(STAMP)
+	$(BIN)/python benchmarks/dynamics.py --out $(OUT)/bench_dynamics.json
+
 ## Lint and the default test suite (what CI runs).
 test: $(STAMP) lint
 	$(BIN)/pytest -q -m "not slow"
 
 ## The slow cases only.
 test-slow: $(STAMP)
-	$(BIN)/pytest -q -m slow || [ $$? -eq 5 ]  # 5: no test is marked slow yet
+	$(BIN)/pytest -q -m slow
 
 test-all: $(STAMP) lint
 	$(BIN)/pytest -q

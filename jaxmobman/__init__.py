@@ -32,6 +32,18 @@ from jaxmobman.scenario import (
 
 __version__ = "0.1.0"
 
+#: The dynamics tier's plants, imported on first use (they load MuJoCo and MJX).
+_LAZY = {"MJXPlant": "jaxmobman.mjx_plant", "MujocoPlant": "jaxmobman.mjx_plant"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'jaxmobman' has no attribute {name!r}")
+
+
 __all__ = [
     "CONSTRAINTS",
     "ArbitrationState",
@@ -40,6 +52,8 @@ __all__ = [
     "Gains",
     "GeneratorConfig",
     "KinematicPlant",
+    "MJXPlant",
+    "MujocoPlant",
     "PaperController",
     "PlantOutput",
     "PlantState",

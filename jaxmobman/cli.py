@@ -189,13 +189,59 @@ def build_parser() -> argparse.ArgumentParser:
     bn.add_argument("--horizon", type=_positive_int("--horizon"), default=2000, help="steps (default 2000)")
     bn.add_argument("--repeats", type=_positive_int("--repeats"), default=3, help="best of (default 3)")
     bn.add_argument("--quick", action="store_true", help="tiny sizes and no memory sweep (a smoke run)")
+
+    tp = sub.add_parser(
+        "teleop",
+        help="drive the simulated robot live from a joystick in the browser",
+        description="Serve a page with a virtual joystick (mouse, touch, arrow keys or a gamepad) and a live "
+        "top view; each browser tab drives its own robot at the control period. Record writes the session "
+        "as a scenario file that `jaxmobman sweep --scenarios` replays.",
+    )
+    tp.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    tp.add_argument("--port", type=_port, default=8765, help="TCP port (default 8765)")
+    tp.add_argument(
+        "--tier", default="kinematic", choices=["kinematic", "mjx", "mujoco"], help="plant (default kinematic)"
+    )
+    tp.add_argument("--scenario", default=None, help="scenario file: initial configuration and obstacles (first row)")
+    tp.add_argument("--gains", default=None, help="gains.json (default: the defaults)")
+    tp.add_argument("--record-dir", default="runs/teleop", help="where recordings go (default runs/teleop)")
+    tp.add_argument("--max-sessions", type=_positive_int("--max-sessions"), default=4, help="robots at once (4)")
     return parser
 
 
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--port = {text!r}: expected an integer in [0, 65535]") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"--port = {value}: expected an integer in [0, 65535]")
+    return value
+
+
+#: XLA flag that makes MJX on CPU about 4x faster here (PERF_NOTES; ``jaxmobman bench-dynamics``
+#: measures it) and slows the kinematic tier a little, so it is set for ``--tier mjx`` only.
+MJX_XLA_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+
+
+def configure_xla_for_mjx() -> bool:
+    """Add :data:`MJX_XLA_FLAG` to ``XLA_FLAGS`` unless it is set already (before JAX starts)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_experimental_ynn_fusion_type" in flags:
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {MJX_XLA_FLAG}".strip()
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
-    configure_host_devices()
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "tier", None) == "mjx":
+        configure_xla_for_mjx()
+    if args.command == "teleop":
+        configure_host_devices(1)  # one robot: one device, the other cores serve the page and the physics
+        return _teleop(parser, args)
+    configure_host_devices()
     if args.command == "sweep":
         return _sweep(parser, args)
     if args.command == "bench":
@@ -287,10 +333,6 @@ def _sweep(parser, args) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     gains = _load_gains(parser, args.gains)
-    if args.tier != "kinematic":
-        parser.error(
-            f"--tier {args.tier}: the MuJoCo dynamics tiers are not available in this version; use --tier kinematic"
-        )
     scenarios = None
     digest = None
     if args.scenarios is not None:
@@ -350,11 +392,51 @@ def _sweep(parser, args) -> int:
     print(format_summary(summary))
     print(
         f"{summary['env_steps']:,} control steps in {summary['wall_s']:.1f} s on {summary['devices']} device(s); "
-        f"{summary['env_steps_per_s'] / 1e6:.2f} M steps/s after the first chunk, "
-        f"which took {summary['compile_s']:.1f} s with compilation"
+        f"{_rate(summary['env_steps_per_s'])} {'after the first chunk' if summary['steady'] else 'overall'}, "
+        f"the first chunk taking {summary['compile_s']:.1f} s with compilation"
     )
     print(f"wrote {out / 'summary.json'} and {out / 'metrics.npz'}")
     return 0
+
+
+def _teleop(parser, args) -> int:
+    gains = _load_gains(parser, args.gains)
+    scenario = None
+    if args.scenario is not None:
+        from jaxmobman.scenario import ScenarioError, load_scenarios
+
+        try:
+            scenario = load_scenarios(args.scenario)
+        except ScenarioError as exc:
+            parser.error(f"--scenario: {exc}")
+    _check_writable(parser, args.record_dir)
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"teleop: listening on {args.host}: anyone who can reach it can drive the robot", file=sys.stderr)
+    from jaxmobman.robot import Robot
+    from jaxmobman.sweep import make_plant
+    from jaxmobman.teleop.server import TeleopServer, serve
+
+    robot = Robot()
+    server = TeleopServer(
+        make_plant(args.tier, robot),
+        tier=args.tier,
+        scenario=scenario,
+        robot=robot,
+        gains=gains,
+        record_dir=args.record_dir,
+        max_sessions=args.max_sessions,
+    )
+    try:
+        serve(server, args.host, args.port)
+    except OSError as exc:
+        parser.error(f"--host {args.host} --port {args.port}: cannot listen there ({exc.strerror or exc})")
+    return 0
+
+
+def _rate(steps_per_s: float) -> str:
+    if steps_per_s >= 1e6:
+        return f"{steps_per_s / 1e6:.2f} M steps/s"
+    return f"{steps_per_s / 1e3:.1f} K steps/s"
 
 
 def _reproduce(parser, args) -> int:

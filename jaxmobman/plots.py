@@ -258,3 +258,94 @@ def scenario_gallery_figure(trajs, scenarios, robot=None, titles=None, columns: 
         )
     fig.tight_layout()
     return _finish(fig, path)
+
+
+_TIER_COLOURS = {"kinematic": "k", "mjx": "tab:blue", "mujoco": "tab:red"}
+
+
+def dynamics_gap_figure(report: dict, arrays: dict, scenarios=None, path: str | Path | None = None):
+    """The gap between tiers (a :func:`~jaxmobman.sim_to_sim.compare_tiers` result): end-effector
+    deviation from the reference over time (median and 95th percentile), rates side by side with
+    their 95 % intervals, odometry slip against the commanded turning rate, and the end-effector
+    paths of the scenario that deviates most."""
+    reference = report["reference"]
+    tiers = list(report["tiers"])
+    others = [t for t in tiers if t != reference]
+    t = np.asarray(arrays["time"])
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
+    ax = axes[0, 0]
+    for tier in others:
+        dev = 1e3 * np.asarray(arrays[tier]["deviation"])
+        colour = _TIER_COLOURS.get(tier)
+        ax.plot(t, np.median(dev, axis=0), color=colour, label=f"{tier}: median")
+        ax.plot(t, np.percentile(dev, 95, axis=0), color=colour, ls="--", label=f"{tier}: 95th percentile")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(f"end-effector deviation from {reference} [mm]")
+    ax.set_title("Path deviation between tiers")
+    ax.legend(fontsize=8)
+    ax = axes[0, 1]
+    rates = ("success", "collision", "joint_limit_violation", "tracking_failure")
+    width = 0.8 / len(tiers)
+    for k, tier in enumerate(tiers):
+        s = report["tiers"][tier]["summary"]
+        ys = np.array([s[f"{r}_rate"] for r in rates])
+        cis = [s.get(f"{r}_ci95", [s[f"{r}_rate"]] * 2) for r in rates]
+        err = np.array([[y - c[0], c[1] - y] for y, c in zip(ys, cis)]).T
+        xs = np.arange(len(rates)) + (k - (len(tiers) - 1) / 2) * width
+        ax.bar(xs, ys, width, yerr=err, capsize=3, color=_TIER_COLOURS.get(tier, None), alpha=0.75, label=tier)
+    ax.set_xticks(np.arange(len(rates)), [r.replace("_", " ") for r in rates], fontsize=8)
+    ax.set_ylabel("rate (95 % interval)")
+    ax.set_title(f"Outcomes of the same {report['n']} scenarios")
+    ax.legend(fontsize=8)
+    ax = axes[1, 0]
+    for tier in tiers:
+        slip = report["tiers"][tier]["slip"]
+        ys = [np.nan if v is None else v for v in slip["omega_abs_mean_by_bin"]]
+        ax.plot(slip["omega_bins"], ys, "o-", color=_TIER_COLOURS.get(tier), label=tier)
+    ax.set_xlabel(r"commanded $|\omega|$ [rad/s]")
+    ax.set_ylabel(r"mean $|\omega_{wheels} - \omega_{true}|$ [rad/s]")
+    ax.set_title("Odometry slip (wheel-implied minus actual turning rate)")
+    ax.legend(fontsize=8)
+    ax = axes[1, 1]
+    if others:
+        worst = int(np.argmax(np.asarray(arrays[others[0]]["deviation"]).max(axis=1)))
+        for tier in tiers:
+            xi = np.asarray(arrays[tier]["record"].xi)[worst]
+            ax.plot(xi[:, 0], xi[:, 1], color=_TIER_COLOURS.get(tier), lw=1.2, label=tier)
+        if scenarios is not None:
+            obs = np.asarray(scenarios.obstacles)[worst]
+            mask = np.asarray(scenarios.obstacle_mask)[worst].astype(bool)
+            ax.plot(obs[mask, 0], obs[mask, 1], "x", color="tab:green", label="obstacles")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"End-effector paths, scenario {worst} (largest deviation)")
+        ax.legend(fontsize=8)
+    for a in axes.ravel():
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def tier_paths_figure(arrays: dict, scenarios, indices, path: str | Path | None = None):
+    """Platform (thin) and end-effector (thick) paths of selected scenarios on every tier of a
+    :func:`~jaxmobman.sim_to_sim.compare_tiers` result, with the obstacles."""
+    tiers = [k for k in arrays if k != "time"]
+    indices = list(indices)
+    fig, axes = plt.subplots(1, len(indices), figsize=(5 * len(indices), 4.6), squeeze=False)
+    for ax, i in zip(axes[0], indices):
+        obs = np.asarray(scenarios.obstacles)[i]
+        mask = np.asarray(scenarios.obstacle_mask)[i].astype(bool)
+        ax.plot(obs[mask, 0], obs[mask, 1], "x", color="tab:green", label="obstacles")
+        for tier in tiers:
+            record = arrays[tier]["record"]
+            colour = _TIER_COLOURS.get(tier)
+            q = np.asarray(record.q)[i]
+            xi = np.asarray(record.xi)[i]
+            ax.plot(q[:, 2], q[:, 3], color=colour, lw=0.8, ls=":")
+            ax.plot(xi[:, 0], xi[:, 1], color=colour, lw=1.6, label=tier)
+        ok = ", ".join(f"{t} {'ok' if arrays[t]['metrics']['success'][i] else 'fails'}" for t in tiers)
+        ax.set_title(f"scenario {i}: {ok}", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    return _finish(fig, path)

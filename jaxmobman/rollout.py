@@ -50,47 +50,66 @@ class Trajectory(NamedTuple):
         return self.indicators[..., 0]
 
 
-def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario, checkpoint: bool = False) -> Trajectory:
-    dt = scenario.dt
-    plant_state = plant.init(robot, scenario.q0)
-    ctrl_state = controller.init(robot, gains, scenario.q0, scenario.obstacles.shape[0])
+def init_carry(plant, controller, robot: Robot, gains: Gains, q0: jax.Array, n_obstacles: int):
+    """The closed loop's state at rest in configuration ``q0`` (7,): ``(controller state, plant
+    state, measured terms)``, as :func:`closed_loop_step` takes it."""
+    plant_state = plant.init(robot, q0)
+    ctrl_state = controller.init(robot, gains, q0, n_obstacles)
     # A controller with a ``measure`` gets the trigonometric terms of q computed once, at the end of
     # the step that produced q, and carried over (see PaperController.step).
     measure = getattr(controller, "measure", None)
+    measured = None if measure is None else measure(robot, q0)
+    return ctrl_state, plant_state, measured
+
+
+def closed_loop_step(
+    plant, controller, robot: Robot, gains: Gains, obstacles, obstacle_mask, dt: float, carry, xi_dot_cmd
+) -> tuple[Any, Trajectory]:
+    """One control period: the controller reads q, the plant holds its command for ``dt``.
+
+    ``carry`` as from :func:`init_carry`; returns the next carry and the period's
+    :class:`Trajectory` row. :func:`rollout` scans this step; the live teleoperation loop calls it
+    once per period, so a recorded session replays to the same trajectory.
+    """
+    ctrl_state, plant_state, measured = carry
+    measure = getattr(controller, "measure", None)
+    q = plant_state.q
+    extra = {} if measure is None else {"arm": measured}
+    ctrl_state, out = controller.step(robot, gains, ctrl_state, q, xi_dot_cmd, obstacles, obstacle_mask, dt, **extra)
+    plant_state, pout = plant.step(robot, plant_state, out.u, dt)
+    row = Trajectory(
+        q=q,
+        xi=out.xi,
+        xi_ref=out.xi_ref,
+        xi_dot_raw=xi_dot_cmd,
+        xi_dot_f=out.xi_dot_f,
+        u_cmd=out.u,
+        u_applied=pout.u_applied,
+        u_ratio_raw=out.u_ratio_raw,
+        alpha=out.alpha,
+        active=out.active,
+        beta=out.beta,
+        potential=out.potential,
+        potentials=out.potentials,
+        indicators=out.indicators,
+        k_f=out.k_f,
+        saturated=pout.saturated,
+    )
+    measured = None if measure is None else measure(robot, plant_state.q)
+    return (ctrl_state, plant_state, measured), row
+
+
+def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario, checkpoint: bool = False) -> Trajectory:
+    carry = init_carry(plant, controller, robot, gains, scenario.q0, scenario.obstacles.shape[0])
 
     def body(carry, xi_dot_cmd):
-        ctrl_state, plant_state, measured = carry
-        q = plant_state.q
-        extra = {} if measure is None else {"arm": measured}
-        ctrl_state, out = controller.step(
-            robot, gains, ctrl_state, q, xi_dot_cmd, scenario.obstacles, scenario.obstacle_mask, dt, **extra
+        return closed_loop_step(
+            plant, controller, robot, gains, scenario.obstacles, scenario.obstacle_mask, scenario.dt, carry, xi_dot_cmd
         )
-        plant_state, pout = plant.step(robot, plant_state, out.u, dt)
-        row = Trajectory(
-            q=q,
-            xi=out.xi,
-            xi_ref=out.xi_ref,
-            xi_dot_raw=xi_dot_cmd,
-            xi_dot_f=out.xi_dot_f,
-            u_cmd=out.u,
-            u_applied=pout.u_applied,
-            u_ratio_raw=out.u_ratio_raw,
-            alpha=out.alpha,
-            active=out.active,
-            beta=out.beta,
-            potential=out.potential,
-            potentials=out.potentials,
-            indicators=out.indicators,
-            k_f=out.k_f,
-            saturated=pout.saturated,
-        )
-        measured = None if measure is None else measure(robot, plant_state.q)
-        return (ctrl_state, plant_state, measured), row
 
-    measured = None if measure is None else measure(robot, scenario.q0)
     if checkpoint:  # reverse mode stores only each step's carry and recomputes the step
         body = jax.checkpoint(body)
-    _, traj = jax.lax.scan(body, (ctrl_state, plant_state, measured), scenario.joystick)
+    _, traj = jax.lax.scan(body, carry, scenario.joystick)
     return traj
 
 
@@ -153,7 +172,7 @@ def pad_batch(tree: Any, size: int) -> Any:
     return jax.tree_util.tree_map(pad, tree)
 
 
-def chunk_runner(fn: Callable, chunk_size: int) -> Callable:
+def chunk_runner(fn: Callable, chunk_size: int, devices: list | None = None) -> Callable:
     """Jit ``vmap(fn)`` for batches of exactly ``chunk_size`` scenarios, split over the local devices.
 
     ``fn(scenario, *shared) -> pytree`` is a single-scenario function; the returned
@@ -168,9 +187,10 @@ def chunk_runner(fn: Callable, chunk_size: int) -> Callable:
     makes the results bitwise independent of the device count: a scenario meets the same machine
     code in every configuration (an SPMD-partitioned program is compiled differently and differs
     in the last bit now and then, which a closed loop can amplify). Every chunk has the same
-    shape, so it compiles once per device.
+    shape, so it compiles once per device. ``devices`` restricts the run to some devices (the C
+    MuJoCo tier uses one: its physics threads take the cores).
     """
-    devices = jax.local_devices()
+    devices = jax.local_devices() if devices is None else list(devices)
     compiled: list[bool] = []
 
     def run(chunk: Scenario, *shared):
@@ -211,6 +231,7 @@ def map_chunks(
     chunk_size: int = 256,
     on_chunk: Callable | None = None,
     shared: tuple = (),
+    devices: list | None = None,
 ) -> Any:
     """Apply the single-scenario ``fn`` to every scenario of a batch, ``chunk_size`` at a time.
 
@@ -219,10 +240,11 @@ def map_chunks(
     Results are gathered to host NumPy arrays; the last chunk is padded and trimmed, so the result
     of scenario i does not depend on the chunk size or the device count.
     ``on_chunk(start, stop, result)`` is called after each chunk (progress, checkpoints).
+    ``devices``: as in :func:`chunk_runner`.
     """
     n = scenarios.batch_size
     size = _round_chunk(chunk_size)
-    run = chunk_runner(fn, size)
+    run = chunk_runner(fn, size, devices)
     parts = []
     for start, stop in iter_chunks(n, size):
         chunk = pad_batch(scenarios[start:stop], size)

@@ -34,14 +34,18 @@ from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
 TIERS = ("kinematic", "mjx", "mujoco")
 
 
-def make_plant(tier: str):
-    """The plant of a tier name."""
+#: Most scenarios one MJX call takes per device (MJX on CPU stalled at 768 and more in one call).
+MJX_MAX_PER_DEVICE = 512
+
+
+def make_plant(tier: str, robot: Robot | None = None):
+    """The plant of a tier name: ``kinematic``, ``mjx`` or ``mujoco`` (the physical model of ``robot``)."""
     if tier == "kinematic":
         return KinematicPlant()
     if tier in ("mjx", "mujoco"):
-        raise NotImplementedError(
-            f"tier '{tier}': the MuJoCo dynamics tiers are not available in this version; use --tier kinematic"
-        )
+        from jaxmobman.mjx_plant import make_physical_plant
+
+        return make_physical_plant(tier, robot)
     raise ValueError(f"tier = {tier!r}: expected one of {TIERS}")
 
 
@@ -126,9 +130,12 @@ def run_sweep(
     gains = Gains() if gains is None else gains
     robot = Robot() if robot is None else robot
     out = Path(out)
-    plant = make_plant(config.tier)
+    plant = make_plant(config.tier, robot)
     controller = PaperController()
     size = _round_chunk(config.chunk_size)
+    if config.tier == "mjx" and size > MJX_MAX_PER_DEVICE * jax.local_device_count():
+        size = MJX_MAX_PER_DEVICE * jax.local_device_count()
+        log(f"tier mjx: chunks of {size} scenarios ({MJX_MAX_PER_DEVICE} per device at most)")
     manifest = {"config": config.to_dict(), "gains": gains.to_dict(), "robot": robot.to_dict()}
     run_id = _digest(manifest)
     chunks_dir = out / "chunks"
@@ -147,7 +154,10 @@ def run_sweep(
 
     dt = scenarios.dt if scenarios is not None else config.generator.dt
     horizon = scenarios.horizon if scenarios is not None else config.generator.horizon
-    run = chunk_runner(sweep_function(plant, controller, dt), size)
+    # The C MuJoCo tier runs the controller on one JAX device: its physics threads use every core
+    # (callbacks from several devices would take turns on the GIL).
+    devices = jax.local_devices()[:1] if config.tier == "mujoco" else None
+    run = chunk_runner(sweep_function(plant, controller, dt), size, devices)
     key = jax.random.key(config.seed)
     spans = list(iter_chunks(config.n, size))
     done = {p.name for p in chunks_dir.glob("chunk_*.npz")}
@@ -179,7 +189,7 @@ def run_sweep(
         steps_done += (stop - start) * horizon
         if bar is not None:
             rate = steps_steady / (now - t_steady) if steps_steady else steps_done / (now - t0)
-            bar.set_postfix_str(f"{rate / 1e6:.2f} M steps/s")
+            bar.set_postfix_str(f"{rate / 1e6:.2f} M steps/s" if rate >= 1e6 else f"{rate / 1e3:.1f} K steps/s")
             bar.update(1)
     if bar is not None:
         bar.close()
@@ -208,9 +218,10 @@ def run_sweep(
         wall_s=wall,
         compile_s=compile_s if compile_s is not None else 0.0,
         env_steps_per_s=rate,
+        steady=bool(steps_steady),  # rate measured after the first chunk (else over the whole run)
         scenarios_file=config.scenarios_file,
         generator=asdict(config.generator),
-        devices=jax.local_device_count(),
+        devices=len(devices) if devices else jax.local_device_count(),
         version=_version(),
     )
     atomic_write(out / "metrics.npz", lambda f: np.savez(f, scenario=np.arange(config.n), **metrics))

@@ -54,10 +54,10 @@ def test_equal_wheel_commands_drive_straight_and_opposite_ones_turn_in_place():
     assert np.hypot(*data.qpos[:2]) < 0.05
 
 
-def test_one_mjx_step_equals_one_c_mujoco_step():
+def _one_step_each(ctrl):
     model = mujoco.MjModel.from_xml_string(robot_mjcf())
     data = mujoco.MjData(model)
-    data.ctrl[:] = [0.3, -0.2, 4.0, 3.0]
+    data.ctrl[:] = ctrl
     for _ in range(50):  # settle on the floor and get moving, so contacts are active
         mujoco.mj_step(model, data)
     with jax.numpy_rank_promotion("allow"):  # MJX relies on implicit rank promotion
@@ -65,5 +65,29 @@ def test_one_mjx_step_equals_one_c_mujoco_step():
         dx = mjx.put_data(model, data)
         dx = jax.jit(mjx.step)(mx, dx)
     mujoco.mj_step(model, data)
-    np.testing.assert_allclose(np.asarray(dx.qpos), data.qpos, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(dx.qvel), data.qvel, atol=1e-3)
+    assert data.ncon >= 4  # both wheels and both casters touch the floor
+    return model, data, dx
+
+
+def test_one_mjx_step_equals_one_c_mujoco_step():
+    _, data, dx = _one_step_each([0.03, -0.02, 4.0, 3.0])  # no actuator at its torque limit
+    for field, atol in (("qpos", 1e-6), ("qvel", 1e-5), ("qacc_warmstart", 1e-2), ("actuator_force", 1e-5)):
+        np.testing.assert_allclose(np.asarray(getattr(dx, field)), getattr(data, field), atol=atol, err_msg=field)
+    np.testing.assert_allclose(np.asarray(dx.site_xpos), data.site_xpos, atol=1e-6)
+
+
+def test_one_mjx_step_equals_one_c_mujoco_step_in_float64(x64):
+    _, data, dx = _one_step_each([0.03, -0.02, 4.0, 3.0])
+    for field in ("qpos", "qvel", "actuator_force", "site_xpos"):
+        np.testing.assert_allclose(np.asarray(getattr(dx, field)), getattr(data, field), atol=1e-12, err_msg=field)
+
+
+def test_mjx_and_c_mujoco_part_when_a_servo_is_at_its_torque_limit(x64):
+    # Measured behaviour, kept visible: with qb2's force clamped at its limit, C MuJoCo's implicitfast
+    # drops the clamped actuator's damping from the implicit step and MJX keeps it, so one step
+    # differs well above rounding even in float64 (the tiers' trajectories part most at start-up,
+    # where the servos saturate; README, dynamics tier).
+    model, data, dx = _one_step_each([0.3, -0.2, 4.0, 3.0])
+    assert abs(data.actuator_force[1]) == pytest.approx(model.actuator_forcerange[1, 1])
+    gap = np.abs(np.asarray(dx.qvel) - data.qvel).max()
+    assert 1e-4 < gap < 0.05

@@ -14,6 +14,10 @@ SMALL = {
         "JAXMOBMAN_NB_FACTORIAL_N": "16",
         "JAXMOBMAN_NB_HORIZON": "200",
     },
+    "dynamics_gap.ipynb": {
+        "JAXMOBMAN_NB_N": "8",
+        "JAXMOBMAN_NB_HORIZON": "100",
+    },
     "gain_tuning.ipynb": {
         "JAXMOBMAN_NB_ITERATIONS": "4",
         "JAXMOBMAN_NB_BATCH": "4",

@@ -145,7 +145,7 @@ def test_cli_sweep_replays_a_scenario_file_and_saves_scenarios(tmp_path):
         (["sweep", "--n", "0", "--out", "X"], "--n = 0: expected an integer >= 1"),
         (["sweep", "--n", "4", "--out", "/proc/forbidden/x"], "--out /proc/forbidden/x: cannot write there"),
         (["sweep", "--n", "4", "--out", "X", "--gains", "missing.json"], "gains file not found"),
-        (["sweep", "--n", "4", "--out", "X", "--tier", "mjx"], "not available in this version"),
+        (["sweep", "--n", "4", "--out", "X", "--tier", "bullet"], "invalid choice: bullet"),
         (["sweep", "--n", "4", "--out", "X", "--aggressiveness", "2"], r"aggressiveness = 2\.0: expected in \[0, 1\]"),
     ],
 )
@@ -184,8 +184,8 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
     real_runner = sweep.chunk_runner
     calls = []
 
-    def interrupted_runner(fn, size):
-        run = real_runner(fn, size)
+    def interrupted_runner(fn, size, devices=None):
+        run = real_runner(fn, size, devices)
 
         def wrapped(chunk, *shared):
             calls.append(1)
@@ -203,8 +203,8 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
 
     counted = []
 
-    def counting_runner(fn, size):
-        run = real_runner(fn, size)
+    def counting_runner(fn, size, devices=None):
+        run = real_runner(fn, size, devices)
 
         def wrapped(chunk, *shared):
             counted.append(1)

@@ -1,0 +1,68 @@
+"""Sim-to-sim report: the same scenarios and gains on the kinematic tier and the dynamics tiers.
+
+    python experiments/sim_to_sim.py --out runs/sim_to_sim [--n 256] [--tiers kinematic,mujoco,mjx]
+
+A thin wrapper of :func:`jaxmobman.sim_to_sim.compare_tiers`: draws ``--n`` random scenarios of
+``--horizon`` steps from ``--seed`` (the sweep's generator), runs them on every tier with the same
+gains, and writes ``report.json`` (rates side by side, end-effector deviation, lag, slip, timings)
+and ``dynamics_gap.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="runs/sim_to_sim")
+    parser.add_argument("--n", type=int, default=256)
+    parser.add_argument("--horizon", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tiers", default="kinematic,mujoco,mjx", help="comma-separated; the first is the reference")
+    parser.add_argument("--gains", default=None, help="gains.json (default: the default gains)")
+    args = parser.parse_args(argv)
+    tiers = tuple(t.strip() for t in args.tiers.split(",") if t.strip())
+    known = ("kinematic", "mjx", "mujoco")
+    for t in tiers:
+        if t not in known:
+            parser.error(f"--tiers: {t!r} is not one of {known}")
+    if args.n < 1 or args.horizon < 2:
+        parser.error(f"--n {args.n} / --horizon {args.horizon}: expected n >= 1 and horizon >= 2")
+
+    from jaxmobman.cli import configure_host_devices, configure_xla_for_mjx
+
+    if "mjx" in tiers:
+        configure_xla_for_mjx()
+    configure_host_devices()
+    import jax
+    import numpy as np
+
+    from jaxmobman._util import atomic_write
+    from jaxmobman.control import Gains
+    from jaxmobman.plots import dynamics_gap_figure
+    from jaxmobman.scenario import GeneratorConfig, random_scenarios
+    from jaxmobman.sim_to_sim import compare_tiers, format_report
+
+    gains = Gains() if args.gains is None else Gains.load(args.gains)
+    scenarios = random_scenarios(jax.random.key(args.seed), args.n, GeneratorConfig(horizon=args.horizon))
+    report, arrays = compare_tiers(scenarios, tiers, reference=tiers[0], gains=gains)
+    report.update(seed=args.seed, gains=gains.to_dict())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "report.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
+    curves = {f"{t}_deviation": arrays[t]["deviation"].astype(np.float32) for t in tiers if "deviation" in arrays[t]}
+    atomic_write(out / "deviation.npz", lambda f: np.savez(f, time=arrays["time"], **curves))
+    dynamics_gap_figure(report, arrays, scenarios, path=out / "dynamics_gap.png")
+    print(format_report(report))
+    print(f"wrote {out / 'report.json'}, {out / 'deviation.npz'} and {out / 'dynamics_gap.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

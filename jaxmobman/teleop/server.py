@@ -1,0 +1,275 @@
+"""The teleoperation server: one page, one WebSocket per browser tab, one live robot per socket.
+
+``jaxmobman teleop`` builds a :class:`TeleopServer` and runs it with aiohttp. Each connection gets
+its own :class:`~jaxmobman.teleop.session.LiveSession` (up to ``max_sessions``; beyond, a clear
+refusal) stepped by its own control task at the control period, against absolute deadlines:
+
+- a step that ends after its deadline counts as a **missed deadline** (reported in every state
+  message); the simulation still advances exactly one step per period of simulated time, and the
+  loop re-synchronises its clock if it falls more than ``resync_periods`` behind;
+- states go to the page every ``state_every`` steps (50 Hz at the default 100 Hz control);
+- every client message is validated by :func:`jaxmobman.teleop.protocol.parse` before anything of
+  it reaches the session; a bad one is answered with an ``error`` and dropped;
+- a closed socket cancels its task and frees its session slot.
+
+The page and its script are files of this package (``teleop/static``): nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import itertools
+import time
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from jaxmobman.teleop import protocol
+from jaxmobman.teleop.session import MAX_OBSTACLES, LiveSession
+
+_STATIC = {"app.js": "application/javascript", "style.css": "text/css", "index.html": "text/html"}
+
+
+class TeleopServer:
+    """The aiohttp application of ``jaxmobman teleop``.
+
+    Args:
+      plant: the plant every session steps (``KinematicPlant()``, ``MJXPlant(robot)``, ...).
+      tier: its name, for the page.
+      scenario: initial configuration and obstacles of every session (paper mission when None).
+      robot, gains: defaults when None.
+      record_dir: where recordings are written (``session-<id>-<n>.npz``).
+      max_sessions: simultaneous robots; one more connection is refused.
+      state_every: control steps between state messages.
+    """
+
+    def __init__(
+        self,
+        plant,
+        tier: str = "kinematic",
+        scenario=None,
+        robot=None,
+        gains=None,
+        record_dir: str | Path = "runs/teleop",
+        max_sessions: int = 4,
+        state_every: int = 2,
+        resync_periods: int = 10,
+        log=print,
+    ):
+        if not (isinstance(max_sessions, int) and max_sessions >= 1):
+            raise ValueError(f"max_sessions = {max_sessions!r}: expected an integer >= 1")
+        if not (isinstance(state_every, int) and state_every >= 1):
+            raise ValueError(f"state_every = {state_every!r}: expected an integer >= 1")
+        self.plant, self.tier, self.scenario = plant, tier, scenario
+        self.robot, self.gains = robot, gains
+        self.record_dir = Path(record_dir)
+        self.max_sessions = max_sessions
+        self.state_every = state_every
+        self.resync_periods = resync_periods
+        self.log = log
+        self.sessions: dict[int, LiveSession] = {}
+        self.missed: dict[int, int] = {}
+        self.periods: dict[int, collections.deque] = {}
+        self._ids = itertools.count(1)
+        self._recordings = itertools.count(1)
+        self.refused = 0
+
+    def new_session(self) -> LiveSession:
+        return LiveSession(self.plant, self.scenario, self.robot, self.gains)
+
+    def warm_up(self) -> float:
+        """Compile the live step before the first connection; returns seconds."""
+        return self.new_session().warm_up()
+
+    def app(self):
+        from aiohttp import web
+
+        app = web.Application()
+        app.router.add_get("/", self._index)
+        app.router.add_get("/static/{name}", self._static)
+        app.router.add_get("/ws", self._websocket)
+        app.router.add_get("/health", self._health)
+        return app
+
+    async def _index(self, request):
+        return self._file("index.html")
+
+    async def _static(self, request):
+        name = request.match_info["name"]
+        if name not in _STATIC:
+            from aiohttp import web
+
+            raise web.HTTPNotFound(text=f"no such file: {name}")
+        return self._file(name)
+
+    def _file(self, name: str):
+        from aiohttp import web
+
+        body = resources.files("jaxmobman.teleop").joinpath("static", name).read_bytes()
+        return web.Response(body=body, content_type=_STATIC[name], headers={"Cache-Control": "no-store"})
+
+    async def _health(self, request):
+        from aiohttp import web
+
+        return web.json_response(
+            {
+                "protocol": protocol.VERSION,
+                "tier": self.tier,
+                "sessions": len(self.sessions),
+                "max_sessions": self.max_sessions,
+                "refused": self.refused,
+            }
+        )
+
+    async def _websocket(self, request):
+        from aiohttp import WSMsgType, web
+
+        # Frames a little over the protocol's limit still arrive, to be answered with an error;
+        # far larger ones close the socket (aiohttp, code 1009).
+        ws = web.WebSocketResponse(max_msg_size=64 * protocol.MAX_MESSAGE_BYTES, heartbeat=20.0)
+        await ws.prepare(request)
+        if len(self.sessions) >= self.max_sessions:
+            self.refused += 1
+            await ws.send_str(
+                protocol.encode(
+                    "error", error=f"server full: {self.max_sessions} sessions are running; try again later"
+                )
+            )
+            await ws.close(code=1013, message=b"server full")
+            return ws
+        sid = next(self._ids)
+        session = self.new_session()
+        self.sessions[sid] = session
+        self.missed[sid] = 0
+        self.periods[sid] = collections.deque(maxlen=100)
+        control = {"paused": False}
+        await ws.send_str(self._welcome(sid, session))
+        task = asyncio.create_task(self._control_loop(sid, session, ws, control))
+        try:
+            async for msg in ws:
+                if msg.type == WSMsgType.TEXT:
+                    await self._handle(sid, session, ws, control, msg.data)
+                elif msg.type == WSMsgType.BINARY:
+                    await self._reply_error(ws, protocol.ProtocolError("binary frames are not part of the protocol"))
+                elif msg.type == WSMsgType.ERROR:
+                    break
+        finally:
+            task.cancel()
+            try:
+                await task
+            except (asyncio.CancelledError, Exception):
+                pass
+            self.sessions.pop(sid, None)
+            self.missed.pop(sid, None)
+            self.periods.pop(sid, None)
+        return ws
+
+    def _welcome(self, sid: int, session: LiveSession) -> str:
+        robot = session.robot
+        return protocol.encode(
+            "welcome",
+            session=sid,
+            tier=self.tier,
+            dt=session.dt,
+            max_speed=session.max_speed,
+            robot={k: np.asarray(v).tolist() for k, v in robot.to_dict().items()},
+            obstacle_influence=float(session.gains.obstacle_influence),
+            max_obstacles=MAX_OBSTACLES,
+            constraints=list(__import__("jaxmobman.potentials", fromlist=["CONSTRAINTS"]).CONSTRAINTS),
+            state_every=self.state_every,
+            limits={"max_message_bytes": protocol.MAX_MESSAGE_BYTES, "world_limit_m": protocol.WORLD_LIMIT},
+        )
+
+    async def _reply_error(self, ws, exc: protocol.ProtocolError | str, request: str | None = None) -> None:
+        text = str(exc)
+        request = getattr(exc, "request", None) or request
+        if not ws.closed:
+            await ws.send_str(protocol.encode("error", error=text, request=request))
+
+    async def _handle(self, sid: int, session: LiveSession, ws, control: dict, data: str) -> None:
+        try:
+            msg = protocol.parse(data)
+        except protocol.ProtocolError as exc:
+            await self._reply_error(ws, exc)
+            return
+        f = msg.fields
+        error = None
+        if msg.type == "joystick":
+            session.set_joystick(f["x"], f["y"])
+        elif msg.type == "pause":
+            control["paused"] = f["paused"]
+        elif msg.type == "reset":
+            session.reset()
+            self.missed[sid] = 0
+        elif msg.type == "add_obstacle":
+            error = session.add_obstacle(f["x"], f["y"])
+        elif msg.type == "remove_obstacle":
+            error = session.remove_obstacle(f.get("x"), f.get("y"), f.get("index"))
+        elif msg.type == "record":
+            if f["action"] == "start":
+                error = session.start_recording()
+                if error is None:
+                    await ws.send_str(protocol.encode("recording"))
+            else:
+                error = await self._stop_recording(sid, session, ws)
+        if error is not None:
+            await self._reply_error(ws, error, msg.type)
+
+    async def _stop_recording(self, sid: int, session: LiveSession, ws) -> str | None:
+        self.record_dir.mkdir(parents=True, exist_ok=True)
+        path = self.record_dir / f"session-{sid}-{next(self._recordings)}.npz"
+        saved, steps, error = session.stop_recording(path)
+        if error is None:
+            self.log(f"teleop: session {sid} recorded {steps} steps to {saved}")
+            await ws.send_str(protocol.encode("recorded", path=str(saved), steps=steps))
+        return error
+
+    async def _control_loop(self, sid: int, session: LiveSession, ws, control: dict) -> None:
+        loop = asyncio.get_running_loop()
+        dt = session.dt
+        deadline = loop.time()
+        last_start = None
+        while not ws.closed:
+            deadline += dt
+            start = loop.time()
+            if last_start is not None:
+                self.periods[sid].append(start - last_start)
+            last_start = start
+            if not control["paused"]:
+                session.step()
+                if session.recording is not None and session.recording.get("full"):
+                    error = await self._stop_recording(sid, session, ws)
+                    await self._reply_error(ws, error or "record: the longest recording is reached; saved", "record")
+            if session.step_count % self.state_every == 0 or control["paused"]:
+                state = session.state()
+                periods = self.periods[sid]
+                state.update(
+                    paused=control["paused"],
+                    missed_deadlines=self.missed[sid],
+                    period_s=float(np.mean(periods)) if periods else dt,
+                )
+                try:
+                    await ws.send_str(protocol.encode("state", **state))
+                except (ConnectionError, RuntimeError):
+                    return
+            now = loop.time()
+            if now > deadline:
+                self.missed[sid] += 1
+                if now - deadline > self.resync_periods * dt:
+                    deadline = now  # far behind (a stall): start again from now
+                await asyncio.sleep(0)
+            else:
+                await asyncio.sleep(deadline - now)
+
+
+def serve(server: TeleopServer, host: str = "127.0.0.1", port: int = 8765, log=print) -> None:
+    """Run ``server`` until interrupted (Ctrl-C)."""
+    from aiohttp import web
+
+    t0 = time.perf_counter()
+    seconds = server.warm_up()
+    log(f"teleop: live step compiled in {seconds:.1f} s ({time.perf_counter() - t0:.1f} s with set-up)")
+    log(f"teleop: open http://{host}:{port}/ (tier {server.tier}, up to {server.max_sessions} sessions, Ctrl-C stops)")
+    web.run_app(server.app(), host=host, port=port, print=None, access_log=None)
