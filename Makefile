@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= runs
 
-.PHONY: demo test test-slow test-all lint format reproduce bench bench-dynamics clean
+.PHONY: demo test test-slow test-all lint format reproduce bench bench-dynamics bench-teleop teleop browser clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -30,15 +30,30 @@ bench: $(STAMP)
 bench-dynamics: $(STAMP)
 	$(BIN)/python benchmarks/dynamics.py --out $(OUT)/bench_dynamics.json
 
+## Live teleoperation in the browser: http://127.0.0.1:8765/
+teleop: $(STAMP)
+	$(BIN)/jaxmobman teleop
+
+## Latency of the live loop (runs/bench_teleop.json).
+bench-teleop: $(STAMP)
+	$(BIN)/python benchmarks/teleop_latency.py --out $(OUT)/bench_teleop.json
+
+## Debian's Chromium, which the browser test drives (installed once, with apt; root or sudo).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+	  echo "installing Debian's chromium for the browser test"; \
+	  $$SUDO apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium >/dev/null; }
+
 ## Lint and the default test suite (what CI runs).
-test: $(STAMP) lint
+test: $(STAMP) lint browser
 	$(BIN)/pytest -q -m "not slow"
 
 ## The slow cases only.
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m slow
 
-test-all: $(STAMP) lint
+test-all: $(STAMP) lint browser
 	$(BIN)/pytest -q
 
 lint: $(STAMP)

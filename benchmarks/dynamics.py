@@ -32,6 +32,8 @@ HERE = Path(__file__).resolve().parent
 if str(HERE.parent) not in sys.path:
     sys.path.insert(0, str(HERE.parent))
 
+from benchmarks.throughput import _best  # noqa: E402
+
 #: MJX settings measured (label -> MJXPlant keyword arguments).
 MJX_VARIANTS = {
     "default": {},
@@ -39,15 +41,6 @@ MJX_VARIANTS = {
     "iterations=1, ls_iterations=4": {"iterations": 1, "ls_iterations": 4},
     "sphere wheels": {"wheel": "sphere"},
 }
-
-
-def _best(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def _scenarios(n: int, horizon: int):
@@ -295,12 +288,9 @@ def main(argv: list[str] | None = None) -> int:
         record = run(n=16, horizon=10, repeats=1, variants={"default": {}}, no_flag=False)
     else:
         record = run(n=args.n, horizon=args.horizon, repeats=args.repeats)
-    from jaxmobman._util import atomic_write
+    from jaxmobman._util import write_json
 
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(out, lambda f: f.write(json.dumps(record, indent=2).encode()))
-    print(f"wrote {out}")
+    print(f"wrote {write_json(args.out, record)}")
     return 0
 
 

@@ -181,3 +181,12 @@ def atomic_write(path: Path, write) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_json(path: str | Path, obj, indent: int = 2) -> Path:
+    """Write ``obj`` as JSON to ``path`` atomically (folders created); returns the path."""
+    import json
+
+    path = Path(path)
+    atomic_write(path, lambda f: f.write(json.dumps(obj, indent=indent).encode()))
+    return path

@@ -324,7 +324,7 @@ def _load_gains(parser, path):
 
 
 def _sweep(parser, args) -> int:
-    from jaxmobman.scenario import GeneratorConfig, ScenarioError, load_scenarios
+    from jaxmobman.scenario import GeneratorConfig
 
     try:
         generator = GeneratorConfig(
@@ -336,10 +336,7 @@ def _sweep(parser, args) -> int:
     scenarios = None
     digest = None
     if args.scenarios is not None:
-        try:
-            scenarios = load_scenarios(args.scenarios)
-        except ScenarioError as exc:
-            parser.error(f"--scenarios: {exc}")
+        scenarios = _load_scenario_file(parser, "--scenarios", args.scenarios)
         available = scenarios.batch_size
         if args.n is not None and args.n > available:
             parser.error(f"--n {args.n}: the scenario file {args.scenarios} holds only {available} scenarios")
@@ -399,16 +396,18 @@ def _sweep(parser, args) -> int:
     return 0
 
 
+def _load_scenario_file(parser, flag: str, path: str):
+    from jaxmobman.scenario import ScenarioError, load_scenarios
+
+    try:
+        return load_scenarios(path)
+    except ScenarioError as exc:
+        parser.error(f"{flag}: {exc}")
+
+
 def _teleop(parser, args) -> int:
     gains = _load_gains(parser, args.gains)
-    scenario = None
-    if args.scenario is not None:
-        from jaxmobman.scenario import ScenarioError, load_scenarios
-
-        try:
-            scenario = load_scenarios(args.scenario)
-        except ScenarioError as exc:
-            parser.error(f"--scenario: {exc}")
+    scenario = None if args.scenario is None else _load_scenario_file(parser, "--scenario", args.scenario)
     _check_writable(parser, args.record_dir)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(f"teleop: listening on {args.host}: anyone who can reach it can drive the robot", file=sys.stderr)

@@ -44,6 +44,7 @@ plant steps in float64 between control periods.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -462,13 +463,13 @@ class MujocoPlant(_PhysicalPlant):
             raise ValueError(f"MujocoPlant.threads = {self.threads!r}: expected an integer >= 1 or None")
 
     @cached_property
-    def _runners(self) -> queue.SimpleQueue:
+    def _runners(self) -> dict[int, queue.SimpleQueue]:
         """Idle ``(mujoco.rollout.Rollout, [MjData])`` pairs; a callback takes one and puts it back.
 
         (Not thread-local storage: XLA calls back from its own worker threads, whose Python thread
         state, and any thread-local object with it, is torn down after every call.)
         """
-        return queue.SimpleQueue()
+        return collections.defaultdict(queue.SimpleQueue)
 
     @cached_property
     def _state_layout(self) -> tuple[int, int, int]:
@@ -487,15 +488,20 @@ class MujocoPlant(_PhysicalPlant):
         assert np.array_equal(state[p : p + m.nq], d.qpos) and np.array_equal(state[v : v + m.nv], d.qvel)
         return state.size, p, v
 
-    def _new_runner(self):
+    def _threads(self, batch: int) -> int:
+        """Worker threads for a batch (0: on the calling thread, for a single robot)."""
+        if batch <= 1:
+            return 0
+        if self.threads is not None:
+            return self.threads
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+    def _new_runner(self, threads: int):
         import mujoco
         from mujoco import rollout
 
-        threads = self.threads
-        if threads is None:
-            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-            threads = cores
-        return rollout.Rollout(nthread=threads), [mujoco.MjData(self.mj_model) for _ in range(threads)]
+        data = [mujoco.MjData(self.mj_model) for _ in range(max(threads, 1))]
+        return rollout.Rollout(nthread=threads), data
 
     def _host_step(self, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray, n: int):
         """Advance every scenario ``n`` physics steps (leading axes are the batch)."""
@@ -509,14 +515,16 @@ class MujocoPlant(_PhysicalPlant):
         initial[:, p : p + m.nq] = qpos2
         initial[:, v : v + m.nv] = qvel2
         control = np.repeat(np.asarray(ctrl, np.float64).reshape(-1, 1, m.nu), n, axis=1)
+        threads = self._threads(initial.shape[0])
+        idle = self._runners[threads]
         try:
-            runner, data = self._runners.get_nowait()
+            runner, data = idle.get_nowait()
         except queue.Empty:
-            runner, data = self._new_runner()
+            runner, data = self._new_runner(threads)
         try:
             states, forces = runner.rollout(m, data, initial, control, nstep=n)
         finally:
-            self._runners.put((runner, data))
+            idle.put((runner, data))
         last = states[:, -1]
         ratio = np.max(np.abs(forces) / self.torque_limits[None, None], axis=(1, 2))
         return (

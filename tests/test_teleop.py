@@ -3,61 +3,18 @@ recording's replay."""
 
 import asyncio
 import json
-import socket
-import threading
 import time
 
+import aiohttp
 import numpy as np
 import pytest
+from teleop_helpers import RunningServer
 
 import jaxmobman as jm
 from jaxmobman.scenario import load_scenarios
 from jaxmobman.teleop import protocol
 from jaxmobman.teleop.server import TeleopServer
 from jaxmobman.teleop.session import LiveSession
-
-aiohttp = pytest.importorskip("aiohttp")  # a declared dependency: present wherever `make test` ran
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class RunningServer:
-    """A TeleopServer on a loopback port, in a thread with its own event loop."""
-
-    def __init__(self, server: TeleopServer):
-        self.server = server
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self._ready = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        from aiohttp import web
-
-        self.loop = asyncio.new_event_loop()
-        asyncio.set_event_loop(self.loop)
-        self.runner = web.AppRunner(self.server.app())
-        self.loop.run_until_complete(self.runner.setup())
-        site = web.TCPSite(self.runner, "127.0.0.1", self.port)
-        self.loop.run_until_complete(site.start())
-        self._ready.set()
-        self.loop.run_forever()
-
-    def __enter__(self):
-        self.server.warm_up()
-        self._thread.start()
-        assert self._ready.wait(30)
-        return self
-
-    def __exit__(self, *exc):
-        asyncio.run_coroutine_threadsafe(self.runner.cleanup(), self.loop).result(30)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(30)
-        self.loop.close()
 
 
 @pytest.fixture(scope="module")

@@ -266,8 +266,14 @@ class TeleopServer:
 
 def serve(server: TeleopServer, host: str = "127.0.0.1", port: int = 8765, log=print) -> None:
     """Run ``server`` until interrupted (Ctrl-C)."""
+    import sys
+
     from aiohttp import web
 
+    # The control loop shares the interpreter with aiohttp (and, on the C MuJoCo tier, with the
+    # physics callback): switch threads more often than the 5 ms default, so a step is never
+    # held that long behind another thread.
+    sys.setswitchinterval(0.0005)
     t0 = time.perf_counter()
     seconds = server.warm_up()
     log(f"teleop: live step compiled in {seconds:.1f} s ({time.perf_counter() - t0:.1f} s with set-up)")

@@ -1,0 +1,109 @@
+"""End to end in headless Chromium: load the page, drag the joystick, see the robot move on the
+canvas, record, and replay the saved scenario file to the same path.
+
+Needs Debian's ``chromium`` (``make test`` installs it: ``make browser``) and Playwright (a dev
+dependency), which drives that browser; nothing is downloaded. The screenshot is written to
+``$JAXMOBMAN_ARTIFACTS`` (default ``runs/test-artifacts``) as ``teleop.png``.
+"""
+
+import io
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from teleop_helpers import RunningServer
+
+import jaxmobman as jm
+from jaxmobman.scenario import load_scenarios
+from jaxmobman.teleop.server import TeleopServer
+
+CHROMIUM = os.environ.get("JAXMOBMAN_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+ARTIFACTS = Path(os.environ.get("JAXMOBMAN_ARTIFACTS", Path(__file__).resolve().parent.parent / "runs/test-artifacts"))
+FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def _canvas_pixels(page) -> np.ndarray:
+    import matplotlib.image as mpimg
+
+    return mpimg.imread(io.BytesIO(page.locator("#world").screenshot()), format="png")[..., :3]
+
+
+def test_drive_record_and_replay_in_a_browser(tmp_path):
+    if not Path(CHROMIUM).exists():
+        pytest.fail(
+            f"no Chromium at {CHROMIUM}: run `make browser` (apt-get install chromium), or set JAXMOBMAN_CHROMIUM"
+        )
+
+    from playwright.sync_api import sync_playwright
+
+    server = TeleopServer(jm.KinematicPlant(), record_dir=tmp_path, max_sessions=2, log=lambda s: None)
+    with RunningServer(server) as rs, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1180, "height": 860})
+            errors = []
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(rs.url + "/")
+            page.wait_for_function("window.teleop.connected && window.teleop.statesReceived > 5", timeout=20_000)
+            before = _canvas_pixels(page)
+            start = page.evaluate("window.teleop.lastState")
+
+            # Click the view to add an obstacle (away from the robot), then record.
+            box = page.locator("#world").bounding_box()
+            page.mouse.click(box["x"] + 60, box["y"] + 60)
+            page.wait_for_function(f"window.teleop.lastState.obstacles.length === {len(start['obstacles']) + 1}")
+            page.click("#record")
+            page.wait_for_function("window.teleop.lastState.recording === true")
+
+            # Drag the joystick right, hold, then up-left, hold, release.
+            stick = page.locator("#joystick").bounding_box()
+            cx, cy = stick["x"] + stick["width"] / 2, stick["y"] + stick["height"] / 2
+            radius = stick["width"] / 2 - 10
+            page.mouse.move(cx, cy)
+            page.mouse.down()
+            page.mouse.move(cx + radius, cy, steps=8)
+            page.wait_for_timeout(1500)
+            page.mouse.move(cx - 0.5 * radius, cy - 0.7 * radius, steps=8)
+            page.wait_for_timeout(1000)
+            page.mouse.up()
+            # The arrow keys drive too.
+            page.keyboard.down("ArrowDown")
+            page.wait_for_function("window.teleop.lastState.xi_dot_cmd[1] < 0", timeout=5_000)
+            page.wait_for_timeout(500)
+            page.keyboard.up("ArrowDown")
+            page.wait_for_function("Math.abs(window.teleop.lastState.xi_dot_cmd[1]) < 1e-9", timeout=5_000)
+
+            moved = page.evaluate("window.teleop.lastState")
+            distance = np.hypot(moved["xi"][0] - start["xi"][0], moved["xi"][1] - start["xi"][1])
+            assert distance > 0.15, distance
+            after = _canvas_pixels(page)
+            changed = np.mean(np.any(np.abs(after - before) > 0.1, axis=-1))
+            assert changed > 0.005, changed  # the robot and its paths moved on the canvas
+
+            page.click("#record")
+            page.wait_for_function("window.teleop.lastRecorded !== null", timeout=10_000)
+            recorded = page.evaluate("window.teleop.lastRecorded")
+            assert page.evaluate("window.teleop.framesDrawn") > 60
+            ARTIFACTS.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "teleop.png"))
+            assert not errors, errors
+        finally:
+            browser.close()
+
+    scenario = load_scenarios(recorded["path"])
+    assert scenario.horizon == recorded["steps"] > 200
+    with np.load(recorded["path"]) as data:
+        live_xi = data["live_xi"][0]
+    traj = jm.rollout(jm.KinematicPlant(), jm.PaperController(), jm.Robot(), jm.Gains(), scenario[0])
+    np.testing.assert_allclose(np.asarray(traj.xi), live_xi, atol=1e-5)
+    assert np.ptp(live_xi, axis=0).max() > 0.15
