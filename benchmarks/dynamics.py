@@ -5,7 +5,10 @@ with the same model (:func:`jaxmobman.mjx_plant.robot_mjcf`, 5 ms physics steps,
 control period) and N = 1024 random scenarios of T control steps:
 
 1. **anchor**: ``mujoco.rollout`` alone with open-loop controls, on every core, as one call of
-   ``2 T`` physics steps and as ``T`` calls of 2 (what a closed loop must do);
+   ``2 T`` physics steps and as ``T`` calls of 2 (what a closed loop must do). The controls are
+   those the closed loop itself sent (recorded from a C MuJoCo tier run), so the physics does the
+   same work as in the tier (contacts, saturated servos, solver iterations); random constant
+   controls, which make lighter work, are timed beside them;
 2. the **C MuJoCo tier**: the sweep program (controller, ``MujocoPlant``, metrics) on one JAX device
    with the physics on every core;
 3. the **MJX tier**: the sweep program with ``MJXPlant`` on every JAX device (512 scenarios per
@@ -53,43 +56,58 @@ def _scenarios(n: int, horizon: int):
 
 
 def measure_anchor(n: int, horizon: int, substeps: int, repeats: int) -> dict:
-    """Open-loop ``mujoco.rollout`` on every core: one long call, and one call per control period."""
+    """Open-loop ``mujoco.rollout`` on every core, one long call and one call per control period,
+    (a) with the controls the closed loop itself sent (the same physics workload: contacts,
+    saturation and solver iterations as in the C MuJoCo tier) and (b) with random constant ones."""
+    import jax
     import mujoco
     import numpy as np
     from mujoco import rollout
 
+    import jaxmobman as jm
     from jaxmobman.mjx_plant import MujocoPlant
+    from jaxmobman.sim_to_sim import run_tier
 
-    plant = MujocoPlant()
+    robot = jm.Robot()
+    plant = MujocoPlant(robot)
     m = plant.mj_model
     size, p, _ = plant._state_layout
     threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     runner = rollout.Rollout(nthread=threads)
     data = [mujoco.MjData(m) for _ in range(threads)]
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
+    scenarios = _scenarios(n, horizon)
+    _, record, _ = run_tier("mujoco", scenarios, robot, chunk_size=n, plant=plant)
+    u = np.asarray(record.u_cmd, np.float64)  # (N, T, 4) as the controller sent them
+    r, b = float(robot.wheel_radius), float(robot.half_track)
+    closed = np.stack([u[..., 0], u[..., 1], (u[..., 2] + b * u[..., 3]) / r, (u[..., 2] - b * u[..., 3]) / r], -1)
     initial = np.zeros((n, size))
-    initial[:, p : p + m.nq] = d.qpos
-    rng = np.random.default_rng(0)
-    ctrl = rng.uniform(-1, 1, (n, 1, m.nu)) * np.array([0.5, 0.5, 5.0, 5.0])
+    initial[:, p : p + m.nq] = np.asarray(jax.vmap(lambda q: plant.init(robot, q).qpos)(scenarios.q0), np.float64)
+    random = np.random.default_rng(0).uniform(-1, 1, (n, 1, m.nu)) * np.array([0.5, 0.5, 5.0, 5.0])
+    random = np.repeat(random, horizon, axis=1)
     steps = horizon * substeps
-    long = np.repeat(ctrl, steps, axis=1)
-    runner.rollout(m, data, initial, long[:, :substeps], nstep=substeps)  # warm-up
-    one_call = _best(lambda: runner.rollout(m, data, initial, long, nstep=steps), repeats)
-    short = np.repeat(ctrl, substeps, axis=1)
+    runner.rollout(m, data, initial, closed[:, :1], nstep=substeps)  # warm-up
+    out = {"threads": threads}
+    for label, ctrl in (("closed_loop_controls", closed), ("random_controls", random)):
+        long = np.repeat(ctrl, substeps, axis=1)  # (N, T * substeps, nu)
+        one_call = _best(lambda long=long: runner.rollout(m, data, initial, long, nstep=steps), repeats)
 
-    def per_period():
-        state = initial
-        for _ in range(horizon):
-            states, _ = runner.rollout(m, data, state, short, nstep=substeps)
-            state = states[:, -1]
+        def per_period(ctrl=ctrl):
+            state = initial
+            for t in range(horizon):
+                states, _ = runner.rollout(
+                    m, data, state, np.repeat(ctrl[:, t : t + 1], substeps, axis=1), nstep=substeps
+                )
+                state = states[:, -1]
 
-    per_call = _best(per_period, repeats)
-    return {
-        "threads": threads,
-        "one_call_control_steps_per_s": n * horizon / one_call,
-        "per_period_control_steps_per_s": n * horizon / per_call,
-    }
+        per_call = _best(per_period, repeats)
+        out[label] = {
+            "one_call_control_steps_per_s": n * horizon / one_call,
+            "per_period_control_steps_per_s": n * horizon / per_call,
+        }
+    # The anchor of the ratios: the same workload as the closed loop, in one call.
+    out["one_call_control_steps_per_s"] = out["closed_loop_controls"]["one_call_control_steps_per_s"]
+    out["per_period_control_steps_per_s"] = out["closed_loop_controls"]["per_period_control_steps_per_s"]
+    return out
 
 
 def measure_tier(tier: str, n: int, horizon: int, repeats: int, **settings) -> dict:
@@ -234,23 +252,25 @@ def run(
 
 def format_record(r: dict) -> str:
     base = r["anchor"]["one_call_control_steps_per_s"]
+    rnd = r["anchor"]["random_controls"]
     rows = [
-        ("mujoco.rollout open loop, one call", base),
-        ("mujoco.rollout open loop, a call per period", r["anchor"]["per_period_control_steps_per_s"]),
+        ("mujoco.rollout, closed loop's controls, 1 call", base),
+        ("mujoco.rollout, closed loop's controls, per period", r["anchor"]["per_period_control_steps_per_s"]),
+        ("mujoco.rollout, random controls, 1 call", rnd["one_call_control_steps_per_s"]),
         ("C MuJoCo tier (closed loop)", r["mujoco_tier"]["control_steps_per_s"]),
     ]
     rows += [(f"MJX tier, {k}", v["control_steps_per_s"]) for k, v in r["mjx_tier"].items()]
     if "mjx_default_without_ynn_flag" in r:
         rows.append(("MJX tier, default, no ynn XLA flag", r["mjx_default_without_ynn_flag"]["control_steps_per_s"]))
     c = r["mujoco_tier"]["control_steps_per_s"]
-    lines = [f"{'form':<46}{'control steps/s':>16}{'anchor /':>10}{'C tier /':>10}"]
-    lines += [f"{name:<46}{v:>16,.0f}{base / v:>9.2f}x{c / v:>9.2f}x" for name, v in rows]
-    lines.append(f"{'accuracy of each setting':<46}{'success':>10}{'same outcome as C':>19}{'|d rmse| med':>14}")
-    lines.append(f"{'  C MuJoCo tier':<46}{r['mujoco_tier']['success_rate']:>10.3f}")
+    lines = [f"{'form':<52}{'control steps/s':>16}{'anchor /':>10}{'C tier /':>10}"]
+    lines += [f"{name:<52}{v:>16,.0f}{base / v:>9.2f}x{c / v:>9.2f}x" for name, v in rows]
+    lines.append(f"{'accuracy of each setting':<52}{'success':>10}{'same outcome as C':>19}{'|d rmse| med':>14}")
+    lines.append(f"{'  C MuJoCo tier':<52}{r['mujoco_tier']['success_rate']:>10.3f}")
     for k, v in r["mjx_tier"].items():
         a = v["vs_mujoco_tier"]
         lines.append(
-            f"{'  ' + k:<46}{v['success_rate']:>10.3f}{a['same_outcome_share']:>19.3f}"
+            f"{'  ' + k:<52}{v['success_rate']:>10.3f}{a['same_outcome_share']:>19.3f}"
             f"{1e3 * a['tracking_rmse_abs_diff_median_m']:>11.3f} mm"
         )
     lines.append(

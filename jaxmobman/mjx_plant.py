@@ -36,7 +36,9 @@ physics state ``qpos`` (11,), ``qvel`` (10,) and the solver's warm start. After 
 ``q = [qb1, qb2, x, y, theta, phi_r, phi_l]`` is read from ``qpos`` with the heading unwrapped
 (continuous across +-pi, like the kinematic tier's), and ``u_applied = [qb1_dot, qb2_dot, v,
 omega]`` from the chassis' actual motion (so wheel slip shows in it). ``saturated`` is set when an
-actuator's force reached its torque limit during the period.
+actuator's force reached its torque limit during the period. A period whose physics diverged
+(non-finite state; seen only with ``iterations=1``) keeps the last finite state, at rest, and
+counts as saturated, so the controller never reads NaN.
 
 **Precision.** The physics state travels in the rollout's dtype (float32 unless x64 is on); the C
 plant steps in float64 between control periods.
@@ -384,9 +386,15 @@ class _PhysicalPlant:
         return PhysicsState(q=q0, qpos=qpos, qvel=zeros, warmstart=zeros)
 
     def _finish(self, state: PhysicsState, qpos, qvel, warmstart, force_ratio) -> tuple[PhysicsState, PlantOutput]:
+        # A physics step that diverged (seen only with a one-iteration solver) must not hand NaN to
+        # the controller: the plant keeps its last finite state, at rest, and reports saturation.
+        finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)) & jnp.all(jnp.isfinite(warmstart))
+        qpos = jnp.where(finite, qpos, state.qpos)
+        qvel = jnp.where(finite, qvel, jnp.zeros_like(qvel))
+        warmstart = jnp.where(finite, warmstart, jnp.zeros_like(warmstart))
         q = _read_q(self._layout, qpos, state.q[4])
         u_applied = _read_u(self._layout, qvel, q[4])
-        saturated = force_ratio >= 1.0 - SATURATION_SLACK
+        saturated = (force_ratio >= 1.0 - SATURATION_SLACK) | ~finite
         return PhysicsState(q, qpos, qvel, warmstart), PlantOutput(u_applied, saturated)
 
 

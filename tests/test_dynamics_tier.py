@@ -204,3 +204,15 @@ def test_forward_mode_gradients_through_the_mjx_tier_match_finite_differences(x6
             assert float(grad[i]) == pytest.approx(float(fd), rel=1e-3)
         with pytest.raises(ValueError, match="Reverse-mode differentiation does not work"):
             jax.grad(loss)(W0)
+
+
+def test_a_diverged_physics_step_keeps_the_last_finite_state():
+    # MJX with a one-iteration solver diverges on this model (benchmarks/dynamics.py); whatever the
+    # cause, the plant hands the controller its last finite state and reports the step saturated.
+    plant = MujocoPlant()
+    state = plant.init(ROBOT, jnp.asarray([0.3, -0.4, 1.0, 2.0, 0.5, 0.0, 0.0]))
+    bad = state.qpos.at[0].set(jnp.nan)
+    new, out = plant._finish(state, bad, state.qvel + jnp.inf, state.warmstart, jnp.zeros(()))
+    assert np.all(np.isfinite(np.asarray(new.q))) and np.all(np.isfinite(np.asarray(out.u_applied)))
+    np.testing.assert_allclose(np.asarray(new.q), np.asarray(state.q), atol=1e-6)
+    assert bool(out.saturated)
