@@ -118,17 +118,14 @@ def measure_tier(tier: str, n: int, horizon: int, repeats: int, **settings) -> d
     import jaxmobman as jm
     from jaxmobman.mjx_plant import make_physical_plant
     from jaxmobman.rollout import chunk_runner
-    from jaxmobman.sweep import MJX_MAX_PER_DEVICE, sweep_function
+    from jaxmobman.sweep import sweep_function, tier_chunking
 
     robot, gains = jm.Robot(), jm.Gains()
     scenarios = _scenarios(n, horizon)
     plant = make_physical_plant(tier, robot, **settings)
     fn = sweep_function(plant, jm.PaperController(), scenarios.dt)
-    if tier == "mujoco":
-        devices, chunk = jax.local_devices()[:1], n
-    else:
-        devices = jax.local_devices()
-        chunk = min(n, MJX_MAX_PER_DEVICE * len(devices))
+    chunk, devices = tier_chunking(tier, n)
+    devices = jax.local_devices() if devices is None else devices
     run = chunk_runner(fn, chunk, devices)
     chunks = [scenarios[s : s + chunk] for s in range(0, n, chunk)]
     t0 = time.perf_counter()

@@ -324,6 +324,7 @@ def _load_gains(parser, path):
 
 
 def _sweep(parser, args) -> int:
+    from jaxmobman._util import format_rate
     from jaxmobman.scenario import GeneratorConfig
 
     try:
@@ -389,7 +390,7 @@ def _sweep(parser, args) -> int:
     print(format_summary(summary))
     print(
         f"{summary['env_steps']:,} control steps in {summary['wall_s']:.1f} s on {summary['devices']} device(s); "
-        f"{_rate(summary['env_steps_per_s'])} {'after the first chunk' if summary['steady'] else 'overall'}, "
+        f"{format_rate(summary['env_steps_per_s'])} {'after the first chunk' if summary['steady'] else 'overall'}, "
         f"the first chunk taking {summary['compile_s']:.1f} s with compilation"
     )
     print(f"wrote {out / 'summary.json'} and {out / 'metrics.npz'}")
@@ -430,12 +431,6 @@ def _teleop(parser, args) -> int:
     except OSError as exc:
         parser.error(f"--host {args.host} --port {args.port}: cannot listen there ({exc.strerror or exc})")
     return 0
-
-
-def _rate(steps_per_s: float) -> str:
-    if steps_per_s >= 1e6:
-        return f"{steps_per_s / 1e6:.2f} M steps/s"
-    return f"{steps_per_s / 1e3:.1f} K steps/s"
 
 
 def _reproduce(parser, args) -> int:

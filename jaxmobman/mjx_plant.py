@@ -53,7 +53,7 @@ import math
 import os
 import queue
 from functools import cached_property
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -318,6 +318,8 @@ class _PhysicalPlant:
     iterations: int | None = None
     ls_iterations: int | None = None
     robot_key: str = dataclasses.field(default="", init=False)
+    #: whether the model carries an ``actuatorfrc`` sensor per actuator (the C plant reads forces there)
+    _force_sensors: ClassVar[bool] = False
 
     def __post_init__(self):
         robot = Robot() if self.robot is None else self.robot
@@ -356,7 +358,7 @@ class _PhysicalPlant:
         """The compiled C MuJoCo model (``mujoco.MjModel``)."""
         import mujoco
 
-        return mujoco.MjModel.from_xml_string(self.mjcf(sensors=isinstance(self, MujocoPlant)))
+        return mujoco.MjModel.from_xml_string(self.mjcf(sensors=self._force_sensors))
 
     @cached_property
     def _layout(self) -> _Layout:
@@ -464,6 +466,7 @@ class MujocoPlant(_PhysicalPlant):
 
     threads: int | None = None
     name: str = "mujoco"
+    _force_sensors: ClassVar[bool] = True
 
     def __post_init__(self):
         super().__post_init__()

@@ -368,8 +368,11 @@ def _check_arrays(source, joy, dt, obs, mask, q0) -> None:
             raise ScenarioError(f"{source}: {name}{list(index)} = {arr[index]}: expected finite values")
 
 
-def save_scenarios(path: str | Path, scenarios: Scenario) -> Path:
-    """Write scenarios to ``path`` (.npz, DESIGN.md format), atomically (temp file + rename)."""
+def save_scenarios(path: str | Path, scenarios: Scenario, extra: dict | None = None) -> Path:
+    """Write scenarios to ``path`` (.npz, DESIGN.md format), atomically (temp file + rename).
+
+    ``extra``: more named arrays to store beside them (e.g. a teleoperation session's live
+    trajectory); :func:`load_scenarios` ignores them."""
     sc = _batched(scenarios)
     path = Path(path)
     arrays = {
@@ -379,6 +382,10 @@ def save_scenarios(path: str | Path, scenarios: Scenario) -> Path:
         "obstacle_mask": np.asarray(sc.obstacle_mask, bool),
         "q0": np.asarray(sc.q0),
     }
+    for name in extra or {}:
+        if name in arrays:
+            raise ValueError(f"save_scenarios: extra array {name!r} would replace a scenario array")
+    arrays.update({k: np.asarray(v) for k, v in (extra or {}).items()})
     atomic_write(path, lambda f: np.savez(f, **arrays))
     return path
 

@@ -26,7 +26,6 @@ import itertools
 import time
 from typing import NamedTuple
 
-import jax
 import numpy as np
 
 from jaxmobman.control import Gains, PaperController
@@ -73,16 +72,12 @@ def run_tier(
     with other settings). Chunking follows the sweep: MJX at most 512 scenarios per device, the C
     MuJoCo tier on one JAX device.
     """
-    from jaxmobman.sweep import MJX_MAX_PER_DEVICE, make_plant
+    from jaxmobman.sweep import make_plant, tier_chunking
 
     robot = Robot() if robot is None else robot
     gains = Gains() if gains is None else gains
     plant = make_plant(tier, robot) if plant is None else plant
-    devices = None
-    if tier == "mjx":
-        chunk_size = min(chunk_size, MJX_MAX_PER_DEVICE * jax.local_device_count())
-    if tier == "mujoco":
-        devices = jax.local_devices()[:1]
+    chunk_size, devices = tier_chunking(tier, chunk_size)
     fn = record_function(plant, PaperController(), scenarios.dt)
     t0 = time.perf_counter()
     metrics, record = map_chunks(fn, scenarios, chunk_size, shared=(robot, gains), devices=devices)

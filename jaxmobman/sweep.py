@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxmobman._util import atomic_write
+from jaxmobman._util import atomic_write, format_rate
 from jaxmobman.control import Gains, PaperController
 from jaxmobman.metrics import Metrics, format_summary, scenario_metrics, summarize
 from jaxmobman.plant import KinematicPlant
@@ -36,6 +36,17 @@ TIERS = ("kinematic", "mjx", "mujoco")
 
 #: Most scenarios one MJX call takes per device (MJX on CPU stalled at 768 and more in one call).
 MJX_MAX_PER_DEVICE = 512
+
+
+def tier_chunking(tier: str, chunk_size: int) -> tuple[int, list | None]:
+    """``(chunk size, devices)`` a tier runs with: the size rounded to the devices used, MJX capped
+    at :data:`MJX_MAX_PER_DEVICE` per device, and the C MuJoCo tier on one JAX device (its physics
+    threads use every core; callbacks from several devices would take turns on the GIL).
+    ``devices`` None means every local device."""
+    size = _round_chunk(chunk_size)
+    if tier == "mjx":
+        size = min(size, MJX_MAX_PER_DEVICE * jax.local_device_count())
+    return size, (jax.local_devices()[:1] if tier == "mujoco" else None)
 
 
 def make_plant(tier: str, robot: Robot | None = None):
@@ -132,10 +143,9 @@ def run_sweep(
     out = Path(out)
     plant = make_plant(config.tier, robot)
     controller = PaperController()
-    size = _round_chunk(config.chunk_size)
-    if config.tier == "mjx" and size > MJX_MAX_PER_DEVICE * jax.local_device_count():
-        size = MJX_MAX_PER_DEVICE * jax.local_device_count()
-        log(f"tier mjx: chunks of {size} scenarios ({MJX_MAX_PER_DEVICE} per device at most)")
+    size, devices = tier_chunking(config.tier, config.chunk_size)
+    if size < _round_chunk(config.chunk_size):
+        log(f"tier {config.tier}: chunks of {size} scenarios ({MJX_MAX_PER_DEVICE} per device at most)")
     manifest = {"config": config.to_dict(), "gains": gains.to_dict(), "robot": robot.to_dict()}
     run_id = _digest(manifest)
     chunks_dir = out / "chunks"
@@ -154,9 +164,6 @@ def run_sweep(
 
     dt = scenarios.dt if scenarios is not None else config.generator.dt
     horizon = scenarios.horizon if scenarios is not None else config.generator.horizon
-    # The C MuJoCo tier runs the controller on one JAX device: its physics threads use every core
-    # (callbacks from several devices would take turns on the GIL).
-    devices = jax.local_devices()[:1] if config.tier == "mujoco" else None
     run = chunk_runner(sweep_function(plant, controller, dt), size, devices)
     key = jax.random.key(config.seed)
     spans = list(iter_chunks(config.n, size))
@@ -189,7 +196,7 @@ def run_sweep(
         steps_done += (stop - start) * horizon
         if bar is not None:
             rate = steps_steady / (now - t_steady) if steps_steady else steps_done / (now - t0)
-            bar.set_postfix_str(f"{rate / 1e6:.2f} M steps/s" if rate >= 1e6 else f"{rate / 1e3:.1f} K steps/s")
+            bar.set_postfix_str(format_rate(rate))
             bar.update(1)
     if bar is not None:
         bar.close()

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.teleop import protocol
 from jaxmobman.teleop.session import MAX_OBSTACLES, LiveSession
 
@@ -177,7 +178,7 @@ class TeleopServer:
             robot={k: np.asarray(v).tolist() for k, v in robot.to_dict().items()},
             obstacle_influence=float(session.gains.obstacle_influence),
             max_obstacles=MAX_OBSTACLES,
-            constraints=list(__import__("jaxmobman.potentials", fromlist=["CONSTRAINTS"]).CONSTRAINTS),
+            constraints=list(CONSTRAINTS),
             state_every=self.state_every,
             limits={"max_message_bytes": protocol.MAX_MESSAGE_BYTES, "world_limit_m": protocol.WORLD_LIMIT},
         )

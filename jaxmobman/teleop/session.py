@@ -253,14 +253,8 @@ class LiveSession:
             q0=jnp.asarray(rec["q0"][None]),
             dt=self.dt,
         )
-        path = save_scenarios(path, scenario)
         # The live trajectory travels with the file (extra arrays, ignored by load_scenarios), so a
         # replay can be checked against it.
-        with np.load(path) as data:
-            arrays = {k: data[k] for k in data.files}
-        arrays["live_q"] = np.stack(rec["q"])[None]
-        arrays["live_xi"] = np.stack(rec["xi"])[None]
-        from jaxmobman._util import atomic_write
-
-        atomic_write(path, lambda f: np.savez(f, **arrays))
+        live = {"live_q": np.stack(rec["q"])[None], "live_xi": np.stack(rec["xi"])[None]}
+        path = save_scenarios(path, scenario, extra=live)
         return path, steps, None
