@@ -206,6 +206,14 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--gains", default=None, help="gains.json (default: the defaults)")
     tp.add_argument("--record-dir", default="runs/teleop", help="where recordings go (default runs/teleop)")
     tp.add_argument("--max-sessions", type=_positive_int("--max-sessions"), default=4, help="robots at once (4)")
+    tp.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="another web origin (scheme://host[:port]) whose pages may drive the robot; repeatable. By default "
+        "only the server's own page, reached through a loopback name or --host, may connect",
+    )
     return parser
 
 
@@ -414,8 +422,13 @@ def _teleop(parser, args) -> int:
         print(f"teleop: listening on {args.host}: anyone who can reach it can drive the robot", file=sys.stderr)
     from jaxmobman.robot import Robot
     from jaxmobman.sweep import make_plant
+    from jaxmobman.teleop.origin import OriginPolicy
     from jaxmobman.teleop.server import TeleopServer, serve
 
+    try:
+        policy = OriginPolicy(args.host, args.allow_origin)
+    except ValueError as exc:
+        parser.error(str(exc))
     robot = Robot()
     server = TeleopServer(
         make_plant(args.tier, robot),
@@ -425,6 +438,7 @@ def _teleop(parser, args) -> int:
         gains=gains,
         record_dir=args.record_dir,
         max_sessions=args.max_sessions,
+        origin_policy=policy,
     )
     try:
         serve(server, args.host, args.port)

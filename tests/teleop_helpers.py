@@ -13,11 +13,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-class RunningServer:
-    """A TeleopServer on a loopback port, in a thread with its own event loop."""
+class RunningApp:
+    """An aiohttp application on a loopback port, in a thread with its own event loop."""
 
-    def __init__(self, server: TeleopServer):
-        self.server = server
+    def __init__(self, app):
+        self.make_app = lambda: app
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self._ready = threading.Event()
@@ -28,7 +28,7 @@ class RunningServer:
 
         self.loop = asyncio.new_event_loop()
         asyncio.set_event_loop(self.loop)
-        self.runner = web.AppRunner(self.server.app())
+        self.runner = web.AppRunner(self.make_app())
         self.loop.run_until_complete(self.runner.setup())
         site = web.TCPSite(self.runner, "127.0.0.1", self.port)
         self.loop.run_until_complete(site.start())
@@ -36,7 +36,6 @@ class RunningServer:
         self.loop.run_forever()
 
     def __enter__(self):
-        self.server.warm_up()
         self._thread.start()
         assert self._ready.wait(30)
         return self
@@ -46,3 +45,16 @@ class RunningServer:
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._thread.join(30)
         self.loop.close()
+
+
+class RunningServer(RunningApp):
+    """A TeleopServer on a loopback port, in a thread with its own event loop."""
+
+    def __init__(self, server: TeleopServer):
+        super().__init__(None)
+        self.server = server
+        self.make_app = server.app
+
+    def __enter__(self):
+        self.server.warm_up()
+        return super().__enter__()

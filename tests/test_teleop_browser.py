@@ -9,11 +9,12 @@ dependency), which drives that browser; nothing is downloaded. The screenshot is
 import io
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from teleop_helpers import RunningServer
+from teleop_helpers import RunningApp, RunningServer
 
 import jaxmobman as jm
 from jaxmobman.scenario import load_scenarios
@@ -30,6 +31,17 @@ FLAGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
+
+
+def _wait_for(page, expression: str, timeout: int = 30_000) -> None:
+    """Poll ``expression`` in the page until it is true (ms). Playwright's ``wait_for_function``
+    evaluates its predicate with ``eval``, which the page's Content-Security-Policy forbids;
+    ``page.evaluate`` is not subject to it, so the page is tested under its real policy."""
+    end = time.monotonic() + timeout / 1000
+    while not page.evaluate(expression):
+        if time.monotonic() > end:
+            raise AssertionError(f"not true within {timeout} ms: {expression}")
+        page.wait_for_timeout(50)
 
 
 def _canvas_pixels(page) -> np.ndarray:
@@ -54,16 +66,16 @@ def test_drive_record_and_replay_in_a_browser(tmp_path):
             errors = []
             page.on("pageerror", lambda exc: errors.append(str(exc)))
             page.goto(rs.url + "/")
-            page.wait_for_function("window.teleop.connected && window.teleop.statesReceived > 5", timeout=20_000)
+            _wait_for(page, "window.teleop.connected && window.teleop.statesReceived > 5", 20_000)
             before = _canvas_pixels(page)
             start = page.evaluate("window.teleop.lastState")
 
             # Click the view to add an obstacle (away from the robot), then record.
             box = page.locator("#world").bounding_box()
             page.mouse.click(box["x"] + 60, box["y"] + 60)
-            page.wait_for_function(f"window.teleop.lastState.obstacles.length === {len(start['obstacles']) + 1}")
+            _wait_for(page, f"window.teleop.lastState.obstacles.length === {len(start['obstacles']) + 1}")
             page.click("#record")
-            page.wait_for_function("window.teleop.lastState.recording === true")
+            _wait_for(page, "window.teleop.lastState.recording === true")
 
             # Drag the joystick right, hold, then up-left, hold, release.
             stick = page.locator("#joystick").bounding_box()
@@ -78,10 +90,10 @@ def test_drive_record_and_replay_in_a_browser(tmp_path):
             page.mouse.up()
             # The arrow keys drive too.
             page.keyboard.down("ArrowDown")
-            page.wait_for_function("window.teleop.lastState.xi_dot_cmd[1] < 0", timeout=5_000)
+            _wait_for(page, "window.teleop.lastState.xi_dot_cmd[1] < 0", 5_000)
             page.wait_for_timeout(500)
             page.keyboard.up("ArrowDown")
-            page.wait_for_function("Math.abs(window.teleop.lastState.xi_dot_cmd[1]) < 1e-9", timeout=5_000)
+            _wait_for(page, "Math.abs(window.teleop.lastState.xi_dot_cmd[1]) < 1e-9", 5_000)
 
             moved = page.evaluate("window.teleop.lastState")
             distance = np.hypot(moved["xi"][0] - start["xi"][0], moved["xi"][1] - start["xi"][1])
@@ -91,7 +103,7 @@ def test_drive_record_and_replay_in_a_browser(tmp_path):
             assert changed > 0.005, changed  # the robot and its paths moved on the canvas
 
             page.click("#record")
-            page.wait_for_function("window.teleop.lastRecorded !== null", timeout=10_000)
+            _wait_for(page, "window.teleop.lastRecorded !== null", 10_000)
             recorded = page.evaluate("window.teleop.lastRecorded")
             assert page.evaluate("window.teleop.framesDrawn") > 60
             ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -107,3 +119,43 @@ def test_drive_record_and_replay_in_a_browser(tmp_path):
     traj = jm.rollout(jm.KinematicPlant(), jm.PaperController(), jm.Robot(), jm.Gains(), scenario[0])
     np.testing.assert_allclose(np.asarray(traj.xi), live_xi, atol=1e-5)
     assert np.ptp(live_xi, axis=0).max() > 0.15
+
+
+def test_a_page_from_another_origin_cannot_connect(tmp_path):
+    """A page served from another local port (another site to the browser) opens a WebSocket to the
+    teleop server: the handshake is refused, no session is created, and the server counts it."""
+    if not Path(CHROMIUM).exists():
+        pytest.fail(
+            f"no Chromium at {CHROMIUM}: run `make browser` (apt-get install chromium), or set JAXMOBMAN_CHROMIUM"
+        )
+    from aiohttp import web
+    from playwright.sync_api import sync_playwright
+
+    server = TeleopServer(jm.KinematicPlant(), record_dir=tmp_path, max_sessions=2, log=lambda s: None)
+    with RunningServer(server) as rs:
+        script = f"""
+          window.result = "pending";
+          const ws = new WebSocket("ws://127.0.0.1:{rs.port}/ws");
+          ws.onmessage = (e) => {{ window.result = "message: " + e.data.slice(0, 40); }};
+          ws.onerror = () => {{ if (window.result === "pending") window.result = "error"; }};
+          ws.onclose = () => {{ if (window.result === "pending") window.result = "closed"; }};
+        """
+        page_html = f"<!doctype html><title>another site</title><script>{script}</script>"
+
+        async def index(request):
+            return web.Response(text=page_html, content_type="text/html")
+
+        other = web.Application()
+        other.router.add_get("/", index)
+        with RunningApp(other) as evil, sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+            try:
+                page = browser.new_page()
+                page.goto(evil.url + "/")
+                _wait_for(page, "window.result !== 'pending'", 10_000)
+                result = page.evaluate("window.result")
+            finally:
+                browser.close()
+    assert result in ("error", "closed"), result
+    assert server.refused_origin >= 1
+    assert not server.sessions

@@ -28,6 +28,7 @@ import numpy as np
 
 from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.teleop import protocol
+from jaxmobman.teleop.origin import SECURITY_HEADERS, OriginPolicy
 from jaxmobman.teleop.session import MAX_OBSTACLES, LiveSession
 
 _STATIC = {"app.js": "application/javascript", "style.css": "text/css", "index.html": "text/html"}
@@ -44,6 +45,9 @@ class TeleopServer:
       record_dir: where recordings are written (``session-<id>-<n>.npz``).
       max_sessions: simultaneous robots; one more connection is refused.
       state_every: control steps between state messages.
+      origin_policy: which ``Host`` and ``Origin`` headers are accepted
+        (:class:`~jaxmobman.teleop.origin.OriginPolicy`; default: loopback names and the page's own
+        origin only).
     """
 
     def __init__(
@@ -57,6 +61,7 @@ class TeleopServer:
         max_sessions: int = 4,
         state_every: int = 2,
         resync_periods: int = 10,
+        origin_policy: OriginPolicy | None = None,
         log=print,
     ):
         if not (isinstance(max_sessions, int) and max_sessions >= 1):
@@ -69,6 +74,8 @@ class TeleopServer:
         self.max_sessions = max_sessions
         self.state_every = state_every
         self.resync_periods = resync_periods
+        self.origin_policy = OriginPolicy() if origin_policy is None else origin_policy
+        self.refused_origin = 0
         self.log = log
         self.sessions: dict[int, LiveSession] = {}
         self.missed: dict[int, int] = {}
@@ -87,7 +94,23 @@ class TeleopServer:
     def app(self):
         from aiohttp import web
 
-        app = web.Application()
+        @web.middleware
+        async def guard(request, handler):
+            # Before any handler runs: a refused handshake never becomes a WebSocket.
+            reason = self.origin_policy.refusal(request.headers.get("Host"), request.headers.get("Origin"))
+            if reason is not None:
+                self.refused_origin += 1
+                return web.Response(status=403, text=f"refused: {reason}\n", headers=SECURITY_HEADERS)
+            try:
+                response = await handler(request)
+            except web.HTTPException as exc:
+                exc.headers.update(SECURITY_HEADERS)
+                raise
+            if not response.prepared:  # a WebSocket's headers went out with the handshake
+                response.headers.update(SECURITY_HEADERS)
+            return response
+
+        app = web.Application(middlewares=[guard])
         app.router.add_get("/", self._index)
         app.router.add_get("/static/{name}", self._static)
         app.router.add_get("/ws", self._websocket)
@@ -121,6 +144,7 @@ class TeleopServer:
                 "sessions": len(self.sessions),
                 "max_sessions": self.max_sessions,
                 "refused": self.refused,
+                "refused_origin": self.refused_origin,
             }
         )
 
@@ -266,7 +290,8 @@ class TeleopServer:
 
 
 def serve(server: TeleopServer, host: str = "127.0.0.1", port: int = 8765, log=print) -> None:
-    """Run ``server`` until interrupted (Ctrl-C)."""
+    """Run ``server`` until interrupted (Ctrl-C). Its origin policy should name ``host``
+    (``OriginPolicy(host, ...)``) when that is not a loopback address."""
     import sys
 
     from aiohttp import web
