@@ -1,6 +1,7 @@
 """The full controller and kinematic plant of jaxmobman written as vectorised NumPy, for the benchmark.
 
-Two forms of the same arithmetic as ``jaxmobman.PaperController`` + ``jaxmobman.KinematicPlant``
+Two forms of the same arithmetic as ``jaxmobman.PaperController.original()`` (the 2006 form, every
+fix of ``jaxmobman.FIXES`` off) + ``jaxmobman.KinematicPlant``
 (every constraint, the arbitration with beta^3 blending, the set-point filter, alpha scaling, the
 last guard, five PI actuator substeps with the exact unicycle step):
 
@@ -52,6 +53,9 @@ class Params:
 
     @classmethod
     def from_jaxmobman(cls, robot, gains, plant, controller, dtype=np.float32) -> Params:
+        on = [name for name, value in controller.fixes().items() if value]
+        if on:
+            raise ValueError(f"the NumPy baseline is the 2006 form: {on} must be off (PaperController.original())")
         g = {k: np.asarray(v, dtype) for k, v in gains.to_dict().items()}
         return cls(
             l1=float(robot.link_lengths[0]),

@@ -67,8 +67,9 @@ def _machine() -> dict:
     }
 
 
-def measure_jax(n: int, horizon: int, chunk: int, repeats: int) -> dict:
-    """Sweep-path throughput over all local devices and over one device, compile time apart."""
+def measure_jax(n: int, horizon: int, chunk: int, repeats: int, controller=None) -> dict:
+    """Sweep-path throughput of ``controller`` (default ``PaperController()``) over all local devices
+    and over one device, compile time apart."""
     import jax
 
     import jaxmobman as jm
@@ -80,7 +81,8 @@ def measure_jax(n: int, horizon: int, chunk: int, repeats: int) -> dict:
     config = GeneratorConfig(horizon=horizon)
     size = _round_chunk(chunk)
     # The very program a sweep runs: robot and gains are traced arguments, shared by the batch.
-    fn = _batched(sweep_function(jm.KinematicPlant(), jm.PaperController(), config.dt), 2)
+    controller = jm.PaperController() if controller is None else controller
+    fn = _batched(sweep_function(jm.KinematicPlant(), controller, config.dt), 2)
     key = jax.random.key(0)
     chunks = [random_scenarios(key, size, config, robot, start=s) for s in range(0, n, size)]
     jax.block_until_ready(chunks)
@@ -123,7 +125,8 @@ def measure_numpy(n: int, horizon: int, loop_steps: int, repeats: int) -> dict:
     import jaxmobman as jm
     from benchmarks import numpy_controller as nc
 
-    params = nc.Params.from_jaxmobman(jm.Robot(), jm.Gains(), jm.KinematicPlant(), jm.PaperController(), np.float32)
+    ctrl = jm.PaperController.original()
+    params = nc.Params.from_jaxmobman(jm.Robot(), jm.Gains(), jm.KinematicPlant(), ctrl, np.float32)
     (joy, obs, mask, q0), dt = _numpy_inputs(n, horizon)
     unrolled = _best(lambda: nc.rollout_unrolled(params, joy, obs, mask, q0, dt), repeats)
     matrix = _best(lambda: nc.rollout_matrix(params, joy, obs, mask, q0, dt), repeats)
@@ -144,7 +147,7 @@ def agreement(n: int, horizon: int) -> dict:
     from benchmarks import numpy_controller as nc
     from jaxmobman.scenario import GeneratorConfig, random_scenarios
 
-    robot, gains, plant, ctrl = jm.Robot(), jm.Gains(), jm.KinematicPlant(), jm.PaperController()
+    robot, gains, plant, ctrl = jm.Robot(), jm.Gains(), jm.KinematicPlant(), jm.PaperController.original()
     sc = random_scenarios(jax.random.key(0), n, GeneratorConfig(horizon=horizon), robot)
     traj = jm.batch_rollout(plant, ctrl, robot, gains, sc)
     params = nc.Params.from_jaxmobman(robot, gains, plant, ctrl, np.float32)
@@ -183,14 +186,20 @@ def run(
     log=print,
 ) -> dict:
     log(f"jaxmobman bench: N = {n}, T = {horizon}, float32, chunks of {chunk}")
+    import jaxmobman as jm
+
     jax_result = measure_jax(n, horizon, chunk, repeats)
     log(f"  JAX done ({jax_result['devices']} devices)")
+    # The NumPy baselines are the 2006 form's arithmetic: time JAX on that form too, side by side.
+    jax_2006 = measure_jax(n, horizon, chunk, repeats, jm.PaperController.original())
+    log("  JAX, 2006 form, done")
     np_result = measure_numpy(n, numpy_horizon, loop_steps, max(1, repeats - 1))
     log("  NumPy done")
     check = agreement(64, 300)
     mem = measure_memory(memory_n, memory_horizon) if memory_n else {"peak_rss_mb": None}
     log("  memory done")
     fast = jax_result["all_devices"]["env_steps_per_s"]
+    same = jax_2006["all_devices"]["env_steps_per_s"]
     record = {
         "benchmark": "throughput",
         "n": n,
@@ -204,9 +213,14 @@ def run(
         "chunk_size": jax_result["chunk_size"],
         **np_result,
         "numpy_horizon": numpy_horizon,
-        "ratio_vs_numpy": fast / np_result["numpy_env_steps_per_s"],
-        "ratio_vs_numpy_matrix": fast / np_result["numpy_matrix_env_steps_per_s"],
-        "ratio_vs_python_loop": fast / np_result["python_loop_env_steps_per_s"],
+        "controllers": {
+            "paper": {**jax_result["all_devices"], "one_device": jax_result["one_device"]},
+            "paper-2006": {**jax_2006["all_devices"], "one_device": jax_2006["one_device"]},
+        },
+        "ratio_default_vs_2006": fast / same,
+        "ratio_vs_numpy": same / np_result["numpy_env_steps_per_s"],
+        "ratio_vs_numpy_matrix": same / np_result["numpy_matrix_env_steps_per_s"],
+        "ratio_vs_python_loop": same / np_result["python_loop_env_steps_per_s"],
         "ratio_devices": fast / jax_result["one_device"]["env_steps_per_s"],
         "numpy_agreement_float32": check,
         **mem,
@@ -219,22 +233,26 @@ def run(
 
 
 def format_record(r: dict) -> str:
+    same = r["controllers"]["paper-2006"]["env_steps_per_s"]
     rows = [
-        ("jaxmobman, all devices", r["env_steps_per_s"], 1.0),
+        ("jaxmobman (default), all devices", r["env_steps_per_s"], r["env_steps_per_s"] / same),
         (
-            "jaxmobman, one device",
+            "jaxmobman (default), one device",
             r["env_steps_per_s_one_device"],
-            r["env_steps_per_s_one_device"] / r["env_steps_per_s"],
+            r["env_steps_per_s_one_device"] / same,
         ),
-        ("NumPy scalar-unrolled", r["numpy_env_steps_per_s"], 1 / r["ratio_vs_numpy"]),
-        ("NumPy matrix form", r["numpy_matrix_env_steps_per_s"], 1 / r["ratio_vs_numpy_matrix"]),
+        ("jaxmobman 2006 form, all devices", same, 1.0),
+        ("NumPy scalar-unrolled (2006)", r["numpy_env_steps_per_s"], 1 / r["ratio_vs_numpy"]),
+        ("NumPy matrix form (2006)", r["numpy_matrix_env_steps_per_s"], 1 / r["ratio_vs_numpy_matrix"]),
         ("Python loop, one scenario", r["python_loop_env_steps_per_s"], 1 / r["ratio_vs_python_loop"]),
     ]
-    lines = [f"{'form':<28}{'control steps/s':>18}{'vs jaxmobman':>15}"]
-    lines += [f"{name:<28}{value:>18,.0f}{ratio:>14.3g}x" for name, value, ratio in rows]
+    lines = [f"{'form':<34}{'control steps/s':>18}{'vs 2006 JAX':>14}"]
+    lines += [f"{name:<34}{value:>18,.0f}{ratio:>13.3g}x" for name, value, ratio in rows]
     lines.append(
-        f"jaxmobman / NumPy unrolled = {r['ratio_vs_numpy']:.1f}x, / NumPy matrix = {r['ratio_vs_numpy_matrix']:.1f}x, "
-        f"/ Python loop = {r['ratio_vs_python_loop']:.0f}x; {r['devices']} devices = {r['ratio_devices']:.2f}x one"
+        f"jaxmobman 2006 form / NumPy unrolled = {r['ratio_vs_numpy']:.1f}x, / NumPy matrix = "
+        f"{r['ratio_vs_numpy_matrix']:.1f}x, / Python loop = {r['ratio_vs_python_loop']:.0f}x (same arithmetic); "
+        f"default / 2006 form = {r['ratio_default_vs_2006']:.2f}x; "
+        f"{r['devices']} devices = {r['ratio_devices']:.2f}x one"
     )
     lines.append(f"compile {r['compile_s']:.2f} s ({r['compile_s_one_device']:.2f} s on one device), not in the rates")
     a = r["numpy_agreement_float32"]

@@ -5,7 +5,16 @@ Data flow: robot + scenario -> controller -> plant -> rollout -> metrics -> loss
 """
 
 from jaxmobman.arbitration import ArbitrationState
-from jaxmobman.control import ControllerState, ControlOutput, Gains, PaperController, alpha_scale
+from jaxmobman.control import (
+    CONTROLLERS,
+    FIXES,
+    ControllerState,
+    ControlOutput,
+    Gains,
+    PaperController,
+    alpha_scale,
+    make_controller,
+)
 from jaxmobman.kinematics import (
     end_effector,
     input_matrix,
@@ -46,6 +55,8 @@ def __getattr__(name: str):
 
 __all__ = [
     "CONSTRAINTS",
+    "CONTROLLERS",
+    "FIXES",
     "ArbitrationState",
     "ControlOutput",
     "ControllerState",
@@ -69,6 +80,7 @@ __all__ = [
     "jacobian",
     "jacobian_bar",
     "load_scenarios",
+    "make_controller",
     "manipulability",
     "map_chunks",
     "paper_scenario",

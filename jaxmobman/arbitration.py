@@ -46,14 +46,15 @@ class ArbitrationState(NamedTuple):
     selection: jax.Array  # (C,) one-hot of ``active`` (carrying the soft gradient when relaxed)
 
 
-def init(dtype=jnp.float32) -> ArbitrationState:
-    """Manipulability active, no transition under way."""
+def init(dtype=jnp.float32, soft_start: bool = False) -> ArbitrationState:
+    """Manipulability active; with ``soft_start`` a transition to it from a zero potential begins
+    (P(t) = beta^3 P_manipulability), otherwise it is fully on from the first step."""
     one_hot = jax.nn.one_hot(MANIPULABILITY, N_CONSTRAINTS, dtype=dtype)
     return ArbitrationState(
         wanting=one_hot > 0,
         active=jnp.asarray(MANIPULABILITY, jnp.int32),
-        blend_from=one_hot,
-        beta=jnp.ones((), dtype),
+        blend_from=jnp.zeros_like(one_hot) if soft_start else one_hot,
+        beta=jnp.zeros((), dtype) if soft_start else jnp.ones((), dtype),
         selection=one_hot,
     )
 

@@ -136,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
         "that completes the set writes the results (default 0/1, everything)",
     )
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _controller_flags(sw)
 
     rp = sub.add_parser(
         "reproduce",
@@ -331,6 +332,31 @@ def _load_gains(parser, path):
         parser.error(f"--gains: {exc}")
 
 
+def _controller_flags(sub) -> None:
+    from jaxmobman.control import CONTROLLERS, FIXES
+
+    sub.add_argument(
+        "--controller",
+        default="paper",
+        choices=CONTROLLERS,
+        help="paper: the paper's scheme with every fix (default); paper-2006: its 2006 form, every fix off",
+    )
+    sub.add_argument(
+        "--enable", action="append", default=[], choices=FIXES, metavar="FIX", help=f"turn a fix on: {', '.join(FIXES)}"
+    )
+    sub.add_argument("--disable", action="append", default=[], choices=FIXES, metavar="FIX", help="turn a fix off")
+
+
+def _make_controller(parser, args):
+    from jaxmobman.control import make_controller
+
+    both = sorted(set(args.enable) & set(args.disable))
+    if both:
+        parser.error(f"--enable and --disable both name {both}")
+    options = {**dict.fromkeys(args.enable, True), **dict.fromkeys(args.disable, False)}
+    return make_controller(args.controller, **options)
+
+
 def _sweep(parser, args) -> int:
     from jaxmobman._util import format_rate
     from jaxmobman.scenario import GeneratorConfig
@@ -342,6 +368,7 @@ def _sweep(parser, args) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     gains = _load_gains(parser, args.gains)
+    controller = _make_controller(parser, args)
     scenarios = None
     digest = None
     if args.scenarios is not None:
@@ -372,7 +399,10 @@ def _sweep(parser, args) -> int:
     )
     print(
         f"jaxmobman sweep: {n} scenarios x {scenarios.horizon if scenarios else generator.horizon} steps, "
-        f"tier {args.tier}, seed {args.seed}, chunks of {args.chunk_size} -> {out}"
+        f"tier {args.tier}, controller {args.controller}"
+        + "".join(f" +{f}" for f in args.enable)
+        + "".join(f" -{f}" for f in args.disable)
+        + f", seed {args.seed}, chunks of {args.chunk_size} -> {out}"
     )
     try:
         summary = run_sweep(
@@ -383,6 +413,7 @@ def _sweep(parser, args) -> int:
             resume=args.resume,
             progress=not args.no_progress,
             part=args.part,
+            controller=controller,
         )
     except ValueError as exc:
         parser.error(str(exc))

@@ -60,6 +60,7 @@ from jaxmobman.potentials import (
     choose_tangent_sign,
     indicators,
     joint_limit_margin,
+    manipulability_indicator,
     obstacle_barrier,
     obstacle_geometry,
     potential_terms,
@@ -91,6 +92,10 @@ _GAIN_SHAPES: dict[str, tuple[int, ...]] = {
     "slow_alpha": (),
     "slow_potential": (),
     "speed_floor": (),
+    "joint_influence": (),
+    "obstacle_stop": (),
+    "joint_stop": (),
+    "tangent_eps": (),
 }
 
 
@@ -123,7 +128,16 @@ class Gains:
         use along its direction (the rest is left to feedback and redundancy).
       slow_alpha: () in (0, 1]: the operator is slowed when alpha < slow_alpha * alpha_max.
       slow_potential: () safety potential at which the operator's speed cap is halved.
-      speed_floor: () in (0, 1]: smallest factor of the speed cap kept when alpha -> 0.
+      speed_floor: () in (0, 1]: smallest factor of the speed cap kept when alpha -> 0 (in the
+        2006 form, also when the safety potential rises; the directional slowing has no floor).
+      joint_influence: () [rad] margin to a joint limit beyond which the C² joint-limit barrier
+        is zero (``joint_margin_off <= joint_influence``, and below the half-range).
+      obstacle_stop: () [m] clearance at which the operator's motion towards an obstacle is
+        fully removed by the directional slowing (``< obstacle_on``).
+      joint_stop: () [rad] margin at which the operator's motion towards a joint limit is fully
+        removed by the directional slowing (``< joint_margin_on``).
+      tangent_eps: () scale of |g| below which the regularised tangential component stops
+        removing its first-order effect on P (keeps it continuous and bounded as g -> 0).
 
     Raises:
       ValueError: naming the field, the value and what was expected.
@@ -151,6 +165,10 @@ class Gains:
     slow_alpha: jax.Array = 0.5
     slow_potential: jax.Array = 0.05
     speed_floor: jax.Array = 0.2
+    joint_influence: jax.Array = 0.6
+    obstacle_stop: jax.Array = 0.05
+    joint_stop: jax.Array = 0.05
+    tangent_eps: jax.Array = 0.1
 
     def __post_init__(self):
         for name, shape in _GAIN_SHAPES.items():
@@ -168,19 +186,18 @@ class Gains:
             ("obstacle_on", "obstacle_off"),
             ("joint_margin_on", "joint_margin_off"),
             ("manipulability_on", "manipulability_off"),
+            ("obstacle_stop", "obstacle_on"),
+            ("joint_stop", "joint_margin_on"),
         ]
         for on, off in pairs:
             a, b = getattr(self, on), getattr(self, off)
+            why = "the slowing ramps from the threshold to the stop" if on.endswith("_stop") else "hysteresis"
             if is_concrete(a) and is_concrete(b):
-                require("Gains", on, a, float(a) < float(b), f"< {off} = {float(b)} (hysteresis)")
-        if is_concrete(self.obstacle_off) and is_concrete(self.obstacle_influence):
-            require(
-                "Gains",
-                "obstacle_off",
-                self.obstacle_off,
-                float(self.obstacle_off) <= float(self.obstacle_influence),
-                f"<= obstacle_influence = {float(self.obstacle_influence)}",
-            )
+                require("Gains", on, a, float(a) < float(b), f"< {off} = {float(b)} ({why})")
+        for off, influence in (("obstacle_off", "obstacle_influence"), ("joint_margin_off", "joint_influence")):
+            a, b = getattr(self, off), getattr(self, influence)
+            if is_concrete(a) and is_concrete(b):
+                require("Gains", off, a, float(a) <= float(b), f"<= {influence} = {float(b)}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python view (floats and lists), the format of ``gains.json``."""
@@ -218,8 +235,9 @@ class Gains:
             raise ValueError(f"{path}: not valid JSON ({exc})") from None
         return cls.from_dict(data, source=str(path))
 
-    def potential_params(self) -> PotentialParams:
-        return PotentialParams(self.obstacle_influence)
+    def potential_params(self, joint_barrier: bool = False, arm_manipulability: bool = False) -> PotentialParams:
+        """The potentials' shape parameters, with the controller's two static switches."""
+        return PotentialParams(self.obstacle_influence, self.joint_influence, joint_barrier, arm_manipulability)
 
     def thresholds(self) -> tuple[jax.Array, jax.Array]:
         """Activation and deactivation thresholds (C,) in the order of the constraints."""
@@ -235,6 +253,7 @@ class ControllerState(NamedTuple):
     arbitration: arbitration.ArbitrationState  # active constraint and transition
     alpha: jax.Array  # () alpha of the previous step (feeds K_f)
     tangent_sign: jax.Array  # (K,) side chosen to go round each obstacle, +1 or -1
+    u_prev: jax.Array  # (4,) command sent at the previous step (0 at rest, before the first)
 
 
 class ControlOutput(NamedTuple):
@@ -246,6 +265,7 @@ class ControlOutput(NamedTuple):
     alpha: jax.Array  # () redundancy scaling
     alpha_scale: jax.Array  # () largest scaling that keeps u within u_max (UNBOUNDED if none)
     u_ratio_raw: jax.Array  # () max_i |u_i| / u_max_i before the last guard
+    accel_ratio_raw: jax.Array  # () max_i |u_i - u_prev_i| / (u_dot_max_i dt) before the acceleration guard
     active: jax.Array  # () int32 active constraint
     beta: jax.Array  # () transition progress
     weights: jax.Array  # (C,) blend weights of the potentials
@@ -262,17 +282,20 @@ class ControlOutput(NamedTuple):
 UNBOUNDED = 1e9
 
 
-def alpha_scale(u_p: jax.Array, u_red: jax.Array, u_max: jax.Array) -> jax.Array:
+def alpha_scale(u_p: jax.Array, u_red: jax.Array, u_max: jax.Array, u_min: jax.Array | None = None) -> jax.Array:
     r"""Largest :math:`\alpha \ge 0` with :math:`|u_p + \alpha u_{red}| \le u_{max}` componentwise.
 
     Per input, :math:`(u_{max,i}\,\mathrm{sign}(u_{red,i}) - u_{p,i})/u_{red,i}`: the paper's ratio
     of absolute values wherever :math:`|u_{p,i}| \le u_{max,i}`, and 0 (no redundancy) where the
     operational term alone already exceeds the limit in the direction of :math:`u_{red,i}`.
     Inputs with :math:`u_{red,i} = 0` impose no bound; with no bound at all the result is
-    :data:`UNBOUNDED` (1e9, finite so trajectories stay free of Inf).
+    :data:`UNBOUNDED` (1e9, finite so trajectories stay free of Inf). With ``u_min`` (4,) the
+    bounds are :math:`u_{min} \le u \le u_{max}` instead (the constraint-damped rated speeds of
+    :meth:`PaperController.input_bounds`; ``u_min <= 0 <= u_max``).
     """
+    u_min = -u_max if u_min is None else u_min
     moving = jnp.abs(u_red) > 1e-12
-    room = u_max * jnp.sign(u_red) - u_p
+    room = jnp.where(u_red > 0, u_max, u_min) - u_p
     ratio = jnp.where(moving, jnp.maximum(room / jnp.where(moving, u_red, 1.0), 0.0), UNBOUNDED)
     return jnp.minimum(jnp.min(ratio), UNBOUNDED)
 
@@ -291,24 +314,91 @@ def platform_tangent_input(v_t: jax.Array, heading: jax.Array, length: jax.Array
     return jnp.stack([zero, zero, heading @ v_t, cross / length])
 
 
-def tangential_command(grad_n: jax.Array, u_t: jax.Array, k: jax.Array, gain: jax.Array) -> jax.Array:
+def tangential_command(
+    grad_n: jax.Array, u_t: jax.Array, k: jax.Array, gain: jax.Array, eps: jax.Array | float = 0.0
+) -> jax.Array:
     r"""Tangential component of :math:`u_0` (4,), neutral for the blended potential to first order.
 
     ``u_t`` (4,) steers the platform along the tangent of the obstacles' level sets
     (:func:`platform_tangent_input` of :math:`\sum_k |\varphi'(c_k)|\,t_k`); it is scaled by
     ``gain`` and K. Its part along :math:`K g^T`, :math:`g = \nabla^T\mathcal P S (I - \bar
-    J^\star\bar J)`, which would change :math:`\mathcal P` to first order, is removed, so the
-    redundancy term still never increases the active potential (:math:`g\,u_t = 0` after
-    removal) and the repulsion alone decides how fast P falls.
+    J^\star\bar J)`, which would change :math:`\mathcal P` to first order, is removed:
+
+    .. math::
+       u_0^t = u_t - \frac{g\,u_t}{g K g^T + \epsilon^2}\,K g^T
+
+    With :math:`\epsilon = 0` (the 2006 form here) the redundancy term never increases the active
+    potential (:math:`g\,u_0^t = 0`), but as :math:`g \to 0` the removed direction spins with
+    :math:`g`'s (a ratio of two vanishing quantities): the command jumps from one step to the next.
+    With :math:`\epsilon > 0` (``Gains.tangent_eps``, the regularised form) the removal fades out
+    for :math:`\|g\| \lesssim \epsilon`: :math:`u_0^t` is a continuous function of g everywhere,
+    bounded by :math:`(1 + k_{max}/k_{min})\|u_t\|`, and :math:`|g\,u_0^t| \le
+    \epsilon^2 |g\,u_t| / (k_{min}\|g\|^2 + \epsilon^2)`, so the tangential part changes P only where
+    the gradient itself is small.
     """
     u_t = gain * k * u_t
     kg = k * grad_n
-    return u_t - safe_div(grad_n @ u_t, grad_n @ kg, 1e-20) * kg
+    return u_t - safe_div(grad_n @ u_t, grad_n @ kg + eps * eps, 1e-20) * kg
+
+
+def acceleration_alpha(
+    alpha: jax.Array, ceiling: jax.Array, u_p: jax.Array, u_red: jax.Array, u_prev: jax.Array, du_max: jax.Array
+) -> jax.Array:
+    r"""The redundancy scaling closest to ``alpha`` for which the command respects rated accelerations.
+
+    The paper: "we must ensure rated acceleration". Its :math:`\alpha_{scale}` keeps
+    :math:`u = u_p + \alpha u_{red}` within the rated speeds; the same reasoning on the change of
+    the command from the previous step's :math:`u^-` gives, per input,
+    :math:`|\lambda u_{red,i} - c_i| \le \delta_i` with :math:`c_i = u^-_i - u_{p,i}` (the
+    redundancy that would leave input i unchanged) and :math:`\delta_i = \dot u_{max,i}\Delta t`,
+    an interval of :math:`\lambda`. Where no :math:`\lambda \in [0, \lambda_{max}]` meets it
+    (the operational term alone breaks that input's rated acceleration, or the redundancy cannot
+    reach back far enough: its least change :math:`b_i = \min_\lambda |\lambda u_{red,i} - c_i|`
+    exceeds :math:`\delta_i`), its budget becomes :math:`\delta_i + 2(b_i - \delta_i)`, as
+    much again above its best as the best is above the rated change: it asks no more than is
+    possible, still pulls towards its best, and the bound stays continuous in :math:`b_i`.
+    The result is ``alpha`` clipped into the intersection of the intervals (their midpoint if
+    they still do not meet), then into :math:`[0, \lambda_{max}]` with
+    :math:`\lambda_{max}` = ``ceiling`` (:math:`\min(\alpha_{scale}, \alpha_{max})` for the rated
+    speeds): the rated speeds always win, while a damped bound of :meth:`PaperController.input_bounds`
+    is reached at the rated deceleration. Scaling keeps :math:`u_{red}` in the null space: the
+    end-effector is not disturbed, only the redundancy is slowed. From rest it ramps the
+    redundancy up at the rated accelerations; when :math:`u_{red}` turns quickly it holds the
+    command back likewise.
+    """
+    moving = jnp.abs(u_red) > 1e-12
+    safe = jnp.where(moving, u_red, 1.0)
+    c = u_prev - u_p
+    best = jnp.abs(jnp.clip(c / safe, 0.0, ceiling) * u_red - c)  # least |lambda u_red - c| on [0, ceiling]
+    best = jnp.where(moving, best, jnp.abs(c))
+    delta = du_max + 2.0 * jnp.maximum(best - du_max, 0.0)
+    b1, b2 = (c - delta) / safe, (c + delta) / safe
+    lo = jnp.max(jnp.where(moving, jnp.minimum(b1, b2), -UNBOUNDED))
+    hi = jnp.min(jnp.where(moving, jnp.maximum(b1, b2), UNBOUNDED))
+    lam = jnp.where(lo <= hi, jnp.clip(alpha, lo, hi), 0.5 * (lo + hi))
+    return jnp.clip(lam, 0.0, ceiling)
+
+
+#: The named improvements on the 2006 form, each a boolean field of :class:`PaperController`.
+FIXES = (
+    "joint_barrier",
+    "directional_slowing",
+    "damped_alpha",
+    "regularised_tangent",
+    "soft_start",
+    "rated_acceleration",
+    "acceleration_guard",
+    "arm_manipulability",
+)
 
 
 @dataclasses.dataclass(frozen=True)
 class PaperController:
-    """The controller of Padois, Fourquet & Chiron (2006) as a pure ``init``/``step`` pair.
+    r"""The controller of Padois, Fourquet & Chiron (2006) as a pure ``init``/``step`` pair.
+
+    Every choice the paper leaves open that decides how well the constraints are kept is a named
+    switch (:data:`FIXES`), all on by default; :meth:`original` turns them all off, the 2006 form
+    as this package first implemented it. Each is static (a change compiles another controller).
 
     Attributes:
       priority: constraint indices (see :data:`jaxmobman.potentials.CONSTRAINTS`), highest
@@ -316,10 +406,56 @@ class PaperController:
       switch_temperature: None (default) for the exact arbitration; a positive temperature gives
         the discrete choice of the active constraint a straight-through soft gradient (forward
         values unchanged; see :mod:`jaxmobman.arbitration`). Used by gain tuning.
+      joint_barrier: the C² joint-limit barrier
+        (:func:`~jaxmobman.potentials.joint_limit_barrier`) instead of the bowl
+        :math:`s^2/\\max(1 - s^2, 0.05)`, whose gradient jumps 20-fold 0.063 rad from the limit.
+      directional_slowing: the set-point filter bounds the part of the operator's motion that
+        drives the platform towards an obstacle or a joint towards its limit by the damped rated
+        speeds of :meth:`input_bounds`, which fall linearly from the activation threshold to 0 at
+        ``obstacle_stop`` / ``joint_stop`` (:meth:`slow_towards_constraints`), and :math:`K_f` keeps
+        only the :math:`\alpha` slowing (with its floor). Off: :math:`K_f` also falls with the
+        safety potential, but never below ``speed_floor`` of the cap, so the operator can push
+        the platform into an obstacle.
+      damped_alpha: :math:`\alpha_{scale}` keeps :math:`u_p + \alpha u_{red}` within the damped
+        rated speeds of :meth:`input_bounds` rather than :math:`\\pm u_{max}`, so the redundancy
+        spent on one constraint never drives the platform into an obstacle or a joint past its
+        limit (the paper's scheme has one active constraint; this keeps the others).
+      regularised_tangent: the tangential component with ``tangent_eps``
+        (:func:`tangential_command`), continuous and bounded as g -> 0.
+      soft_start: start from rest with a :math:`\beta^3` transition from a zero potential to the
+        manipulability potential, instead of with the manipulability potential fully on.
+      rated_acceleration: bound the redundancy scaling so that the command respects the rated
+        accelerations (:func:`acceleration_alpha`); an addition to the paper's mechanisms.
+      acceleration_guard: a last guard on the command's change, as the speed guard is on its
+        size: when :math:`u - u^-` would break a rated acceleration it is scaled down (direction
+        kept), so the sent command always respects them. It acts where ``rated_acceleration``
+        cannot, when the operational term itself changes too fast (fast arm motion changing
+        :math:`\bar J^\star`); the end-effector then falls behind for a step and the feedback
+        term catches up. How often it acts is recorded (``accel_guard_fraction``).
+      arm_manipulability: the manipulability indicator :math:`\\min(w, |w_b|)`, which sees the
+        arm's own singularity (:func:`~jaxmobman.potentials.manipulability_indicator`).
     """
 
     priority: tuple[int, ...] = arbitration.DEFAULT_PRIORITY
     switch_temperature: float | None = None
+    joint_barrier: bool = True
+    directional_slowing: bool = True
+    damped_alpha: bool = True
+    regularised_tangent: bool = True
+    soft_start: bool = True
+    rated_acceleration: bool = True
+    acceleration_guard: bool = True
+    arm_manipulability: bool = True
+
+    @classmethod
+    def original(cls, **changes) -> PaperController:
+        """The 2006 form with this package's first choices: every switch of :data:`FIXES` off
+        (``changes`` may turn some back on, or set the other fields)."""
+        return cls(**{**dict.fromkeys(FIXES, False), **changes})
+
+    def fixes(self) -> dict[str, bool]:
+        """Each switch of :data:`FIXES` and whether it is on."""
+        return {name: getattr(self, name) for name in FIXES}
 
     def __post_init__(self):
         if sorted(self.priority) != list(range(N_CONSTRAINTS)):
@@ -330,6 +466,9 @@ class PaperController:
             raise ValueError(
                 f"PaperController.switch_temperature = {self.switch_temperature!r}: expected None or a number > 0"
             )
+        for name in FIXES:
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"PaperController.{name} = {getattr(self, name)!r}: expected True or False")
 
     def init(self, robot: Robot, gains: Gains, q0: jax.Array, n_obstacles: int) -> ControllerState:
         """Controller state at rest for the initial configuration ``q0`` (7,)."""
@@ -337,9 +476,10 @@ class PaperController:
         dtype = q0.dtype
         return ControllerState(
             filter=setpoint.init(end_effector(robot, q0)),
-            arbitration=arbitration.init(dtype),
+            arbitration=arbitration.init(dtype, soft_start=self.soft_start),
             alpha=jnp.zeros((), dtype),
             tangent_sign=jnp.ones((n_obstacles,), dtype),
+            u_prev=jnp.zeros((4,), dtype),
         )
 
     def measure(self, robot: Robot, q: jax.Array) -> ArmTerms:
@@ -385,9 +525,11 @@ class PaperController:
             [float(i == j) - (rows[i][0] * cols[j][0] + rows[i][1] * cols[j][1]) for j in range(4)] for i in range(4)
         ]
 
-        terms = potential_terms(robot, q, arm, obstacles, mask, gains.potential_params())
+        params = self._potential_params(gains)
+        terms = potential_terms(robot, q, arm, obstacles, mask, params)
         margin = joint_limit_margin(robot, q)
-        ind = jnp.stack([jnp.min(terms.clearance), margin[0], margin[1], terms.manipulability])
+        w_ind = manipulability_indicator(terms.manipulability, terms.arm_manipulability, params)
+        ind = jnp.stack([jnp.min(terms.clearance), margin[0], margin[1], w_ind])
         arb, weights = self._arbitrate(gains, state, ind, dt)
         w_obs, w_j1, w_j2, w_m = (weights[i] for i in range(N_CONSTRAINTS))
         p_all = terms.values
@@ -395,10 +537,13 @@ class PaperController:
         safety = potential - w_m * p_all[MANIPULABILITY]
 
         # Set-point filter (eqs. 4-5); the speed cap needs J̄* d along the operator's direction.
-        raw_speed = safe_norm(xi_dot_cmd)
-        d = safe_div(xi_dot_cmd, raw_speed)
+        n_dot_h = terms.normal_x * arm.c + terms.normal_y * arm.s  # (K,)
+        bounds = self.input_bounds(robot, gains, q, terms.clearance, n_dot_h)
+        cmd = self.slow_towards_constraints(robot, gains, xi_dot_cmd, rows, bounds)
+        raw_speed = safe_norm(cmd)
+        d = safe_div(cmd, raw_speed)
         rates = jnp.stack([r[0] * d[0] + r[1] * d[1] for r in rows])
-        filt, k_f = self._set_point(robot, gains, state, xi_dot_cmd, raw_speed, rates, safety, dt)
+        filt, k_f = self._set_point(robot, gains, state, cmd, raw_speed, rates, safety, dt, rows, bounds)
         xi_ref = state.filter.xi_ref
         xi_dot_f = filt.xi_dot_f
 
@@ -426,12 +571,93 @@ class PaperController:
         vty = w_obs * ordered_sum(push * terms.normal_x)
         zero = jnp.zeros_like(vtx)
         u_t = jnp.stack([zero, zero, arm.c * vtx + arm.s * vty, (arm.c * vty - arm.s * vtx) / robot.platform_radius])
-        u0 = -gains.K * grad_n + tangential_command(grad_n, u_t, gains.K, gains.tangential_gain)
+        u0 = -gains.K * grad_n + tangential_command(
+            grad_n, u_t, gains.K, gains.tangential_gain, self._tangent_eps(gains)
+        )
         u_red = jnp.stack([sum(null[i][j] * u0[j] for j in range(4)) for i in range(4)])
 
-        return self._finish(robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi)
+        return self._finish(
+            robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi, dt, bounds
+        )
 
     # Pieces shared by the fast and the reference forms ------------------------------------------
+
+    def _potential_params(self, gains: Gains) -> PotentialParams:
+        return gains.potential_params(self.joint_barrier, self.arm_manipulability)
+
+    def _tangent_eps(self, gains: Gains) -> jax.Array | float:
+        return gains.tangent_eps if self.regularised_tangent else 0.0
+
+    def input_bounds(
+        self, robot: Robot, gains: Gains, q: jax.Array, clearance: jax.Array, n_dot_h: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        r"""The rated speeds damped by the safety constraints: ``(u_lower, u_upper)``, each (4,).
+
+        ``clearance`` (K,) and ``n_dot_h`` (K,) are each obstacle's clearance and :math:`n_k\cdot h`
+        (unit vector from the obstacle to O_p, dotted with the heading). With :math:`\rho(m)` the
+        ramp from 1 at the activation threshold to 0 at the stop margin
+        (:func:`~jaxmobman.setpoint.approach_ramp`):
+
+        - an arm joint may move towards its lower limit at :math:`u_{max,j}\,\rho(q_j - q_j^{lo})`
+          at most, and towards its upper limit likewise;
+        - the platform closes obstacle k's clearance at :math:`-(n_k\cdot h)\,v`, so
+          :math:`v \le u_{max,v}\,\rho(c_k)/|n_k\cdot h|` for each obstacle ahead
+          (:math:`n_k\cdot h < 0`) and :math:`v \ge -u_{max,v}\,\rho(c_k)/|n_k\cdot h|` behind;
+          the platform's rotation moves no clearance (O_p is the disc's centre).
+
+        These are velocity dampers, as in whole-body QP controllers, given to the paper's two
+        mechanisms: the set-point filter (``directional_slowing``) and the :math:`\alpha` scaling
+        (``damped_alpha``). With neither on they are never computed; the result is then
+        :math:`\pm u_{max}`.
+        """
+        u_max = robot.u_max
+        if not (self.directional_slowing or self.damped_alpha):
+            return -u_max, u_max
+        ramp = setpoint.approach_ramp(clearance, gains.obstacle_stop, gains.obstacle_on)  # (K,)
+        reach = u_max[2] * ramp  # (K,) largest approach speed of each obstacle
+        along = jnp.abs(n_dot_h)
+        room = jnp.where(along * u_max[2] > reach, safe_div(reach, along), u_max[2])  # (K,)
+        v_hi = jnp.min(jnp.where(n_dot_h < 0.0, room, u_max[2]))
+        v_lo = -jnp.min(jnp.where(n_dot_h > 0.0, room, u_max[2]))
+        lo, hi = [], []
+        for j in range(2):
+            margin_lo = q[j] - robot.joint_limits[j, 0]
+            margin_hi = robot.joint_limits[j, 1] - q[j]
+            lo.append(-u_max[j] * setpoint.approach_ramp(margin_lo, gains.joint_stop, gains.joint_margin_on))
+            hi.append(u_max[j] * setpoint.approach_ramp(margin_hi, gains.joint_stop, gains.joint_margin_on))
+        return jnp.stack([lo[0], lo[1], v_lo, -u_max[3]]), jnp.stack([hi[0], hi[1], v_hi, u_max[3]])
+
+    def slow_towards_constraints(
+        self, robot: Robot, gains: Gains, cmd: jax.Array, rows, bounds, scale: bool = True
+    ) -> jax.Array:
+        r"""A velocity set-point (2,) whose operational rates respect the damped rated speeds.
+
+        ``rows``: the four rows of :math:`\bar J^\star` as (x, y) pairs; ``bounds`` from
+        :meth:`input_bounds`. For v and each arm joint in turn, the rate
+        :math:`\rho_i = r_i \cdot \dot\xi^*` the set-point asks of the input is (with ``scale``)
+        multiplied by the share of its rated speed the constraint leaves in that direction,
+        :math:`u^+_i/u_{max,i}` for :math:`\rho_i > 0` and :math:`|u^-_i|/u_{max,i}` for
+        :math:`\rho_i < 0` (the paper's slowing of the operational movement as the potential
+        rises, on the offending component alone), then clipped into ``speed_margin`` times the
+        bounds (:func:`~jaxmobman.setpoint.set_rate`). So the part of the operator's motion that
+        drives into a safety constraint falls from the activation threshold and is zero at the
+        stop margin, with no floor, while the motion along the obstacle and away from it keeps
+        its full speed. The identity when ``directional_slowing`` is off.
+        """
+        if not self.directional_slowing:
+            return cmd
+        lower, upper = gains.speed_margin * bounds[0], gains.speed_margin * bounds[1]
+        out = (cmd[0], cmd[1])
+        for i in (2, 0, 1):
+            share_hi, share_lo = bounds[1][i] / robot.u_max[i], -bounds[0][i] / robot.u_max[i]
+
+            def new_rate(rho, i=i, share_hi=share_hi, share_lo=share_lo):
+                if scale:
+                    rho = rho * jnp.where(rho > 0.0, share_hi, share_lo)
+                return jnp.clip(rho, lower[i], upper[i])
+
+            out = setpoint.set_rate(out, rows[i], new_rate)
+        return jnp.stack(out)
 
     def _arbitrate(self, gains: Gains, state: ControllerState, ind: jax.Array, dt: float):
         on, off = gains.thresholds()
@@ -440,33 +666,53 @@ class PaperController:
         )
         return arb, arbitration.blend_weights(arb)
 
-    @staticmethod
-    def _set_point(robot, gains, state, xi_dot_cmd, raw_speed, rates, safety, dt):
-        """The filter gain K_f (from the speed cap along J̄* d, alpha, the safety potential) and eqs. 4-5."""
+    def _set_point(self, robot, gains, state, xi_dot_cmd, raw_speed, rates, safety, dt, rows, bounds):
+        """The filter gain K_f (from the speed cap along J̄* d, alpha, the safety potential) and eqs. 4-5.
+
+        With ``directional_slowing`` the safety constraints act on the set-point's direction
+        (:meth:`slow_towards_constraints`), on the filter's input and on its output (which is its
+        state: as the bounds tighten, the filtered set-point follows them rather than winding up),
+        and K_f keeps only the alpha slowing."""
         cap = jnp.minimum(gains.xi_dot_max, setpoint.speed_cap_from_rates(rates, robot.u_max, gains.speed_margin))
         k_f = setpoint.speed_gain(
             raw_speed,
             cap,
             state.alpha,
             gains.alpha_max,
-            safety,
+            jnp.zeros_like(safety) if self.directional_slowing else safety,
             gains.slow_alpha,
             gains.slow_potential,
             gains.speed_floor,
         )
-        return setpoint.step(state.filter, xi_dot_cmd, k_f, gains.xi_ddot_max, gains.tau_min, dt), k_f
+        filt = setpoint.step(state.filter, xi_dot_cmd, k_f, gains.xi_ddot_max, gains.tau_min, dt)
+        if self.directional_slowing:
+            xi_dot_f = self.slow_towards_constraints(robot, gains, filt.xi_dot_f, rows, bounds, scale=False)
+            filt = setpoint.FilterState(xi_dot_f=xi_dot_f, xi_ref=state.filter.xi_ref + dt * xi_dot_f)
+        return filt, k_f
 
-    @staticmethod
-    def _finish(robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi):
+    def _finish(
+        self, robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi, dt, bounds
+    ):
         """alpha scaling, the control law u = u_p + alpha u_red, the last guard, and the outputs."""
         a_scale = alpha_scale(u_p, u_red, robot.u_max)
         alpha = jnp.minimum(a_scale, gains.alpha_max)
+        ceiling = alpha
+        if self.damped_alpha:
+            a_scale = alpha_scale(u_p, u_red, bounds[1], bounds[0])
+            alpha = jnp.minimum(a_scale, gains.alpha_max)
+        if self.rated_acceleration:
+            alpha = acceleration_alpha(alpha, ceiling, u_p, u_red, state.u_prev, robot.u_dot_max * dt)
         # The control law of section 3: eq. 3 (redundant_solution) with u0 scaled by alpha, from the
         # two terms already computed, so the limits alpha_scale guarantees hold exactly for u.
         u = u_p + alpha * u_red
         ratio = jnp.max(jnp.abs(u) / robot.u_max)
         u_sent = u / jnp.maximum(ratio, 1.0)
-        new_state = ControllerState(filter=filt, arbitration=arb, alpha=alpha, tangent_sign=sign)
+        change = u_sent - state.u_prev
+        accel_ratio = jnp.max(jnp.abs(change) / (robot.u_dot_max * dt))
+        if self.acceleration_guard:
+            # Between two commands within the rated speeds, so the result is too (a box is convex).
+            u_sent = state.u_prev + change / jnp.maximum(accel_ratio, 1.0)
+        new_state = ControllerState(filter=filt, arbitration=arb, alpha=alpha, tangent_sign=sign, u_prev=u_sent)
         out = ControlOutput(
             u=u_sent,
             u_p=u_p,
@@ -474,6 +720,7 @@ class PaperController:
             alpha=alpha,
             alpha_scale=a_scale,
             u_ratio_raw=ratio,
+            accel_ratio_raw=accel_ratio,
             active=arb.active,
             beta=arb.beta,
             weights=weights,
@@ -486,6 +733,28 @@ class PaperController:
             k_f=k_f,
         )
         return new_state, out
+
+
+#: Controller names :func:`make_controller` knows: the paper's scheme with every fix, and its 2006 form.
+CONTROLLERS = ("paper", "paper-2006")
+
+
+def make_controller(name: str = "paper", **options) -> PaperController:
+    """A controller by name (:data:`CONTROLLERS`), with ``options`` setting its fields
+    (``make_controller("paper-2006", soft_start=True)``, say).
+
+    Raises:
+      ValueError: for an unknown name or option, naming what is known.
+    """
+    known = {f.name for f in dataclasses.fields(PaperController)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"make_controller({name!r}): unknown options {unknown}; expected some of {sorted(known)}")
+    if name == "paper":
+        return PaperController(**options)
+    if name == "paper-2006":
+        return PaperController.original(**options)
+    raise ValueError(f"controller {name!r}: expected one of {CONTROLLERS}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -519,9 +788,9 @@ class ReferenceController(PaperController):
         s_mat = input_matrix(robot, q)  # (7, 4)
 
         # Arbitration on the indicators, then the beta^3 blend of the potentials.
-        pparams = gains.potential_params()
+        pparams = self._potential_params(gains)
         geom = obstacle_geometry(robot, q, obstacles, mask)
-        ind = indicators(robot, q, geom.clearance)  # (C,)
+        ind = indicators(robot, q, geom.clearance, pparams)  # (C,)
         arb, weights = self._arbitrate(gains, state, ind, dt)
 
         def blended(qq):
@@ -532,16 +801,19 @@ class ReferenceController(PaperController):
         safety = weights @ p_all - weights[MANIPULABILITY] * p_all[MANIPULABILITY]
 
         # Set-point filter (eqs. 4-5) with K_f from the speed cap, alpha and the safety potential.
-        raw_speed = safe_norm(xi_dot_cmd)
-        direction = safe_div(xi_dot_cmd, raw_speed)
-        filt, k_f = self._set_point(robot, gains, state, xi_dot_cmd, raw_speed, jstar @ direction, safety, dt)
+        heading = s_mat[2:4, 2]
+        rows = tuple((jstar[i, 0], jstar[i, 1]) for i in range(4))
+        bounds = self.input_bounds(robot, gains, q, geom.clearance, geom.normal @ heading)
+        cmd = self.slow_towards_constraints(robot, gains, xi_dot_cmd, rows, bounds)
+        raw_speed = safe_norm(cmd)
+        direction = safe_div(cmd, raw_speed)
+        filt, k_f = self._set_point(robot, gains, state, cmd, raw_speed, jstar @ direction, safety, dt, rows, bounds)
 
         # Operational term (section 2.3).
         u_p = jstar @ (filt.xi_dot_f + gains.W * (state.filter.xi_ref - xi))
 
         # Redundancy term (section 3): gradient projection plus the obstacle's tangential part.
         grad_n = (grad_p @ s_mat) @ null  # (4,)  ∇ᵀP S (I - J*J̄)
-        heading = s_mat[2:4, 2]
         travel = jnp.where(safe_norm(filt.xi_dot_f) > 1e-3, filt.xi_dot_f, heading)
         inside = geom.clearance < gains.obstacle_influence
         sign = jnp.where(inside, state.tangent_sign, choose_tangent_sign(geom.normal, travel))
@@ -552,7 +824,11 @@ class ReferenceController(PaperController):
         )[1]  # (K,) dφ/dc
         v_t = weights[OBSTACLE] * (jnp.abs(dphi) @ tangential_direction(geom.normal, sign))  # (2,) world
         u_t = platform_tangent_input(v_t, heading, robot.platform_radius)  # (4,)
-        u0 = -gains.K * grad_n + tangential_command(grad_n, u_t, gains.K, gains.tangential_gain)
+        u0 = -gains.K * grad_n + tangential_command(
+            grad_n, u_t, gains.K, gains.tangential_gain, self._tangent_eps(gains)
+        )
         u_red = null @ u0
 
-        return self._finish(robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi)
+        return self._finish(
+            robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi, dt, bounds
+        )

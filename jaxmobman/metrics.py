@@ -46,8 +46,11 @@ class Metrics(NamedTuple):
     max_abs_u_ratio: jax.Array  # max over steps and inputs of |u_i| / u_max_i (sent commands)
     max_u_ratio_raw: jax.Array  # the same before the controller's last guard
     guard_fraction: jax.Array  # share of steps where the last guard had to scale u down
-    accel_violation: jax.Array  # bool, a command changed faster than u_dot_max
-    max_accel_ratio: jax.Array  # max |du_i/dt| / u_dot_max_i of the sent commands
+    accel_guard_fraction: jax.Array  # share of steps whose command change broke a rated acceleration before the guard
+    accel_violation: jax.Array  # bool, a command changed faster than u_dot_max (from rest: u = 0 before step 0)
+    max_accel_ratio: jax.Array  # max |du_i/dt| / u_dot_max_i of the sent commands, from rest
+    accel_violation_fraction: jax.Array  # share of steps whose command change broke a rated acceleration
+    max_applied_accel_ratio: jax.Array  # the same ratio for the inputs the plant realised, from rest
     torque_saturation_fraction: jax.Array  # share of steps where an actuator hit its torque limit
     tracking_rmse: jax.Array  # [m] RMS of |xi*_f - xi|
     tracking_max: jax.Array  # [m] max of |xi*_f - xi|
@@ -65,8 +68,11 @@ def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
     qb = traj.q[:, 0:2]
     excess = jnp.max(jnp.maximum(jnp.maximum(lo - qb, qb - hi), 0.0))
     u_ratio = jnp.max(jnp.abs(traj.u_cmd) / robot.u_max[None])
-    accel = jnp.abs(jnp.diff(traj.u_cmd, axis=0)) / dt / robot.u_dot_max[None]
-    max_accel = jnp.max(accel, initial=0.0)
+    # From rest: the command before the first step is 0, so the jump of the first command counts.
+    rest = jnp.zeros_like(traj.u_cmd[:1])
+    accel = jnp.abs(jnp.diff(traj.u_cmd, axis=0, prepend=rest)) / dt / robot.u_dot_max[None]
+    max_accel = jnp.max(accel)
+    applied = jnp.abs(jnp.diff(traj.u_applied, axis=0, prepend=rest)) / dt / robot.u_dot_max[None]
     err = jnp.linalg.norm(traj.xi_ref - traj.xi, axis=-1)
     tracking_max = jnp.max(err)
     raw_speed = ordered_sum(jnp.linalg.norm(traj.xi_dot_raw, axis=-1))
@@ -87,8 +93,11 @@ def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
         max_abs_u_ratio=u_ratio,
         max_u_ratio_raw=jnp.max(traj.u_ratio_raw),
         guard_fraction=jnp.mean(traj.u_ratio_raw > 1.0 + LIMIT_SLACK),
+        accel_guard_fraction=jnp.mean(traj.accel_ratio_raw > 1.0 + LIMIT_SLACK),
         accel_violation=max_accel > 1.0 + LIMIT_SLACK,
         max_accel_ratio=max_accel,
+        accel_violation_fraction=jnp.mean(jnp.max(accel, axis=-1) > 1.0 + LIMIT_SLACK),
+        max_applied_accel_ratio=jnp.max(applied),
         torque_saturation_fraction=jnp.mean(traj.saturated),
         tracking_rmse=jnp.sqrt(ordered_mean(err**2)),
         tracking_max=tracking_max,
@@ -136,7 +145,10 @@ def summarize(metrics: Metrics | dict) -> dict:
     out["max_abs_u_ratio"] = float(np.max(m["max_abs_u_ratio"]))
     out["max_u_ratio_raw"] = float(np.max(m["max_u_ratio_raw"]))
     out["guard_fraction_mean"] = float(np.mean(m["guard_fraction"]))
+    out["accel_guard_fraction_mean"] = float(np.mean(m["accel_guard_fraction"]))
     out["max_accel_ratio_p95"] = float(np.percentile(m["max_accel_ratio"], 95))
+    out["accel_violation_fraction_mean"] = float(np.mean(m["accel_violation_fraction"]))
+    out["max_applied_accel_ratio_p95"] = float(np.percentile(m["max_applied_accel_ratio"], 95))
     out["torque_saturation_fraction_mean"] = float(np.mean(m["torque_saturation_fraction"]))
     out["tracking_rmse_mean"] = float(np.mean(m["tracking_rmse"]))
     out["tracking_rmse_p95"] = float(np.percentile(m["tracking_rmse"], 95))
@@ -160,6 +172,7 @@ def format_summary(summary: dict) -> str:
     for key, unit in (
         ("max_abs_u_ratio", ""),
         ("guard_fraction_mean", ""),
+        ("max_accel_ratio_p95", ""),
         ("tracking_rmse_mean", "m"),
         ("tracking_rmse_p95", "m"),
         ("min_clearance_p05", "m"),

@@ -214,6 +214,29 @@ def factorial_rates_figure(
     return _finish(fig, path)
 
 
+def ablation_figure(
+    rows: list[dict],
+    rates: tuple[str, ...] = ("success", "collision", "joint_limit_violation", "tracking_failure", "accel_violation"),
+    path: str | Path | None = None,
+):
+    """Each rate with its 95 % Wilson interval for every variant of an ablation study
+    (``rows`` as :func:`jaxmobman.ablation.run_ablation` returns them), one panel per rate."""
+    labels = [r["label"] for r in rows]
+    y = np.arange(len(rows))[::-1]
+    fig, axes = plt.subplots(1, len(rates), figsize=(3.0 * len(rates) + 2.2, 0.32 * len(rows) + 1.4), sharey=True)
+    for ax, rate in zip(np.atleast_1d(axes), rates):
+        values = np.array([r["summary"][f"{rate}_rate"] for r in rows])
+        ci = np.array([r["summary"][f"{rate}_ci95"] for r in rows])
+        colours = ["tab:red" if lab == "2006 form" else "tab:blue" if lab == "all fixes" else "0.35" for lab in labels]
+        ax.errorbar(values, y, xerr=[values - ci[:, 0], ci[:, 1] - values], fmt="none", ecolor=colours, capsize=2)
+        ax.scatter(values, y, c=colours, s=14, zorder=3)
+        ax.set_title(rate.replace("_", " ") + " rate", fontsize=9)
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].set_yticks(y, labels, fontsize=8)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
 def metric_distributions_figure(metrics: dict, path: str | Path | None = None):
     """Histograms of minimum clearance and mean alpha, and the share of time each constraint is
     active, over the scenarios of a sweep (``metrics`` as returned by ``load_sweep``)."""

@@ -104,6 +104,27 @@ def joint_limit_bowl(robot: Robot, q: jax.Array, floor: float = 0.05) -> jax.Arr
     return s**2 / jnp.maximum(1.0 - s**2, floor)
 
 
+def joint_limit_barrier(robot: Robot, q: jax.Array, influence: jax.Array) -> jax.Array:
+    r"""C² barriers (2,) on the arm joints: :math:`\varphi` of :func:`obstacle_barrier` on each limit's margin.
+
+    .. math::
+       P_j = \varphi(q_j - q_j^{lo}) + \varphi(q_j^{hi} - q_j),\qquad
+       \varphi(m) = \frac{d_J}{3}\left(\frac{(d_J - m)_+}{d_J}\right)^3,\qquad
+       \left|\frac{\partial P_j}{\partial q_j}\right| = \left(\frac{(d_J - m)_+}{d_J}\right)^2
+
+    with :math:`d_J` = ``influence`` [rad] (``Gains.joint_influence``, less than the half-range, so
+    at most one limit is within reach). Zero at mid-range, C² everywhere (the paper asks for C²
+    potentials), with a gradient that grows monotonically towards each limit and on beyond it.
+    **Scaling:** the gradient is 1 [1/rad · rad] at the limit, the obstacle barrier's gradient at
+    contact, so :math:`K\nabla P` is then of the order of the joint's rated speed (1 rad/s), and it
+    is :math:`((d_J - m_{on})/d_J)^2` = 0.17 at the activation margin :math:`m_{on}` = 0.35 rad
+    (defaults), of the order of the manipulability gradient there, not 50 times it.
+    """
+    margin_lo = q[0:2] - robot.joint_limits[:, 0]
+    margin_hi = robot.joint_limits[:, 1] - q[0:2]
+    return obstacle_barrier(margin_lo, influence) + obstacle_barrier(margin_hi, influence)
+
+
 def joint_limit_margin(robot: Robot, q: jax.Array) -> jax.Array:
     """Distance (2,) [rad] of each arm joint to its nearest limit (negative beyond it)."""
     return jnp.minimum(q[0:2] - robot.joint_limits[:, 0], robot.joint_limits[:, 1] - q[0:2])
@@ -129,26 +150,51 @@ def manipulability_potential(robot: Robot, q: jax.Array, eps: float = 1e-4) -> j
 
 
 class PotentialParams(NamedTuple):
-    """The shape parameters of the potentials (traced; taken from :class:`~jaxmobman.Gains`)."""
+    """The shape parameters of the potentials (``influence`` and ``joint_influence`` traced, from
+    :class:`~jaxmobman.Gains`; the two switches static, from the controller)."""
 
     influence: jax.Array  # () [m] d_0, clearance beyond which P_obs = 0
+    joint_influence: jax.Array | float = 0.6  # () [rad] d_J of the joint-limit barrier
+    joint_barrier: bool = False  # C² barrier (True) or the bowl s²/max(1 - s², floor) (False)
+    arm_manipulability: bool = False  # manipulability indicator min(w, w_b) (True) or w (False)
+
+
+def joint_limit_potential(robot: Robot, q: jax.Array, params: PotentialParams) -> jax.Array:
+    """The joint-limit potentials (2,) the parameters select: barrier or bowl."""
+    if params.joint_barrier:
+        return joint_limit_barrier(robot, q, params.joint_influence)
+    return joint_limit_bowl(robot, q)
 
 
 def potentials(robot: Robot, q: jax.Array, obstacles: jax.Array, mask: jax.Array, params: PotentialParams) -> jax.Array:
     """All four potentials (4,) at q, in the order of :data:`CONSTRAINTS`."""
     p_obs = obstacle_potential(robot, q, obstacles, mask, params.influence)
-    p_jl = joint_limit_bowl(robot, q)
+    p_jl = joint_limit_potential(robot, q, params)
     p_w = manipulability_potential(robot, q)
     return jnp.stack([p_obs, p_jl[0], p_jl[1], p_w])
 
 
-def indicators(robot: Robot, q: jax.Array, clearance: jax.Array) -> jax.Array:
-    """The four indicators (4,): min clearance [m], joint margins [rad], manipulability w.
+def arm_manipulability(robot: Robot, q: jax.Array) -> jax.Array:
+    r"""The arm's own manipulability :math:`|w_b| = l_1 l_2 |\sin q_{b2}|` [m²]: 0 stretched or folded."""
+    return robot.link_lengths[0] * robot.link_lengths[1] * jnp.abs(jnp.sin(q[1]))
+
+
+def manipulability_indicator(w: jax.Array, w_arm: jax.Array, params: PotentialParams) -> jax.Array:
+    r"""The manipulability constraint's indicator: :math:`w` of :math:`\bar J` (2006 form), or
+    :math:`\min(w, |w_b|)`, which also falls as the arm stretches: the platform keeps :math:`\bar J`
+    of full rank (w stays near 1.3) while the arm's own singularity takes the platform's forward
+    motion out of the null space."""
+    return jnp.minimum(w, w_arm) if params.arm_manipulability else w
+
+
+def indicators(robot: Robot, q: jax.Array, clearance: jax.Array, params: PotentialParams) -> jax.Array:
+    """The four indicators (4,): min clearance [m], joint margins [rad], manipulability.
 
     For each, a *low* value is the dangerous side.
     """
     margin = joint_limit_margin(robot, q)
-    return jnp.stack([jnp.min(clearance), margin[0], margin[1], manipulability(robot, q)])
+    w = manipulability_indicator(manipulability(robot, q), arm_manipulability(robot, q), params)
+    return jnp.stack([jnp.min(clearance), margin[0], margin[1], w])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -157,12 +203,12 @@ def indicators(robot: Robot, q: jax.Array, clearance: jax.Array) -> jax.Array:
 
 
 class PotentialTerms(NamedTuple):
-    """Every potential, its gradient and the geometry behind the indicators, at one configuration.
+    r"""Every potential, its gradient and the geometry behind the indicators, at one configuration.
 
     The gradients are derived by hand (checked against ``jax.jacobian`` of :func:`potentials` in
     the tests). Only their non-zero partials are kept: the obstacle potential depends on (x, y),
     the bowls on their own joint, and manipulability on (qb1, qb2) only, since
-    :math:`\\det(\bar J \bar J^T)` is invariant to the platform pose.
+    :math:`\det(\bar J \bar J^T)` is invariant to the platform pose.
     """
 
     p_obstacle: jax.Array  # () P_obs
@@ -172,6 +218,7 @@ class PotentialTerms(NamedTuple):
     d_joint: tuple[jax.Array, jax.Array]  # dP_j/dq_j [1/rad]
     d_manipulability: tuple[jax.Array, jax.Array]  # dP_w/dqb1, dP_w/dqb2 [1/rad]
     manipulability: jax.Array  # () w = sqrt(det(J̄ J̄^T))
+    arm_manipulability: jax.Array  # () |w_b| = l1 l2 |sin qb2|
     clearance: jax.Array  # (K,) [m], FAR where masked
     normal_x: jax.Array  # (K,) unit vector from each obstacle to O_p, x
     normal_y: jax.Array  # (K,) ... y
@@ -211,9 +258,9 @@ def potential_terms(
     r"""The values of :func:`potentials` with their gradients, written on scalars.
 
     Manipulability uses the Cauchy-Binet form
-    :math:`\det(ar Jar J^T) = \sum_{i<j} (ar J_{:,i} 	imes ar J_{:,j})^2` of the six 2x2
+    :math:`\det(\bar J\bar J^T) = \sum_{i<j} (\bar J_{:,i} \times \bar J_{:,j})^2` of the six 2x2
     minors, which are (with :math:`E = l_1 + l_2`, mount m, heading h, all world-frame vectors)
-    :math:`l_1	imes l_2,\ -E\cdot h,\ E	imes m,\ -l_2\cdot h,\ l_2	imes(m + l_1),\ (m+E)\cdot h`;
+    :math:`l_1\times l_2,\ -E\cdot h,\ E\times m,\ -l_2\cdot h,\ l_2\times(m + l_1),\ (m+E)\cdot h`;
     each minor's derivative follows from :math:`\partial l_i/\partial q = \mathrm{rot}_{90}(l_i)`.
     The first minor is the arm's own :math:`w_b = l_1 l_2 \sin q_{b2}`.
     """
@@ -229,9 +276,16 @@ def potential_terms(
     p_obs = ordered_sum(d0 / 3.0 * x**3)  # fixed order: the same bits in any batch or sharding
     d_obs = (ordered_sum(slope * nx), ordered_sum(slope * ny))
 
-    # Joint-limit bowls: P = s^2 / max(1 - s^2, floor), s = (q - mid) / half.
     p_joint, d_joint = [], []
-    for j in range(2):
+    for j in range(2 if params.joint_barrier else 0):
+        # C² barriers: P = phi(q - lo) + phi(hi - q), dP/dq = -x_lo^2 + x_hi^2.
+        dj = params.joint_influence
+        x_lo = jnp.maximum(dj - (q[j] - robot.joint_limits[j, 0]), 0.0) / dj
+        x_hi = jnp.maximum(dj - (robot.joint_limits[j, 1] - q[j]), 0.0) / dj
+        p_joint.append(dj / 3.0 * (x_lo**3 + x_hi**3))
+        d_joint.append(x_hi * x_hi - x_lo * x_lo)
+    for j in range(0 if params.joint_barrier else 2):
+        # Joint-limit bowls (2006 form here): P = s^2 / max(1 - s^2, floor), s = (q - mid) / half.
         lo, hi = robot.joint_limits[j, 0], robot.joint_limits[j, 1]
         half = 0.5 * (hi - lo)
         s = (q[j] - 0.5 * (lo + hi)) / half
@@ -273,6 +327,7 @@ def potential_terms(
         d_joint=tuple(d_joint),
         d_manipulability=d_w,
         manipulability=safe_sqrt(det),
+        arm_manipulability=jnp.abs(w_arm),
         clearance=clearance,
         normal_x=nx,
         normal_y=ny,

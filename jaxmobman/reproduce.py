@@ -27,15 +27,25 @@ def count_cusps(v: np.ndarray, threshold: float = 0.01) -> int:
 
 
 def reproduce(out: str | Path, gains: Gains | None = None) -> dict:
-    """Run the scripted mission; write the figures, the trajectory and ``report.json`` to ``out``."""
+    """Run the scripted mission with the default controller, and again with its 2006 form (every fix
+    off, in ``out/2006``); write the figures, the trajectories and ``report.json`` to ``out``."""
+    out = Path(out)
+    gains = Gains() if gains is None else gains
+    report = mission(out, PaperController(), gains)
+    report["2006_form"] = mission(out / "2006", PaperController.original(), gains)
+    atomic_write(out / "report.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
+    return report
+
+
+def mission(out: Path, controller: PaperController, gains: Gains) -> dict:
+    """One run of the scripted mission under ``controller``: figures, ``trajectory.npz`` and
+    ``report.json`` in ``out``; returns the report."""
     from jaxmobman import plots
 
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    gains = Gains() if gains is None else gains
     robot = Robot()
     scenario = paper_scenario()
-    traj = rollout(KinematicPlant(), PaperController(), robot, gains, scenario)
+    traj = rollout(KinematicPlant(), controller, robot, gains, scenario)
     metrics = {k: np.asarray(v).tolist() for k, v in scenario_metrics(robot, traj, scenario.dt)._asdict().items()}
     traj = type(traj)(*(np.asarray(x) for x in traj))
     arrays = {k: v for k, v in traj._asdict().items()}
@@ -55,18 +65,22 @@ def reproduce(out: str | Path, gains: Gains | None = None) -> dict:
     spans = plots.active_spans(traj.active, OBSTACLE)
     raw = np.linalg.norm(traj.xi_dot_raw, axis=1)
     filt = np.linalg.norm(traj.xi_dot_f, axis=1)
-    slowed = [bool(np.mean(raw[a:b] - filt[a:b]) > 0.01) for a, b in spans]
+    drops = [float(np.mean(raw[a:b] - filt[a:b])) for a, b in spans]
     report = {
+        "controller": {"fixes": controller.fixes()},
         "duration_s": traj.active.shape[0] * scenario.dt,
         "obstacles": int(np.sum(np.asarray(scenario.obstacle_mask))),
         "obstacle_avoidance_spans": len(spans),
         "spans_s": [[round(a * scenario.dt, 2), round(b * scenario.dt, 2)] for a, b in spans],
-        "spans_with_filtered_speed_below_commanded": int(sum(slowed)),
+        "mean_speed_drop_per_span_m_s": [round(d, 4) for d in drops],
+        "spans_with_filtered_speed_below_commanded": int(sum(d > 0.01 for d in drops)),
         "min_clearance_m": float(np.min(traj.clearance)),
         "collision": bool(metrics["collision"]),
         "platform_cusps": count_cusps(traj.u_applied[:, 2]),
         "max_abs_u_ratio": float(metrics["max_abs_u_ratio"]),
+        "max_accel_ratio": float(metrics["max_accel_ratio"]),
         "guard_fraction": float(metrics["guard_fraction"]),
+        "accel_guard_fraction": float(metrics["accel_guard_fraction"]),
         "tracking_max_m": float(metrics["tracking_max"]),
         "speed_ratio": float(metrics["speed_ratio"]),
         "active_fraction": dict(zip(CONSTRAINTS, (float(x) for x in metrics["active_fraction"]))),

@@ -35,6 +35,7 @@ class Trajectory(NamedTuple):
     u_cmd: jax.Array  # (T, 4) command sent to the actuators
     u_applied: jax.Array  # (T, 4) inputs realised by the plant at the end of the step
     u_ratio_raw: jax.Array  # (T,) max_i |u_i|/u_max_i before the last guard
+    accel_ratio_raw: jax.Array  # (T,) max_i |u_i - u_prev_i|/(u_dot_max_i dt) before the acceleration guard
     alpha: jax.Array  # (T,) redundancy scaling
     active: jax.Array  # (T,) int32 active constraint
     beta: jax.Array  # (T,) transition progress
@@ -86,6 +87,7 @@ def closed_loop_step(
         u_cmd=out.u,
         u_applied=pout.u_applied,
         u_ratio_raw=out.u_ratio_raw,
+        accel_ratio_raw=out.accel_ratio_raw,
         alpha=out.alpha,
         active=out.active,
         beta=out.beta,

@@ -59,7 +59,7 @@ def direction_speed_cap(jstar: jax.Array, direction: jax.Array, u_max: jax.Array
 
 
 def speed_cap_from_rates(rates: jax.Array, u_max: jax.Array, margin: jax.Array) -> jax.Array:
-    """:func:`direction_speed_cap` from the input rates (4,) per m/s along the direction, :math:`\bar J^\\star d`."""
+    r""":func:`direction_speed_cap` from the input rates (4,) per m/s along the direction, :math:`\bar J^\star d`."""
     per_unit = jnp.abs(rates)
     ratio = jnp.where(per_unit > 1e-9, margin * u_max / jnp.where(per_unit > 1e-9, per_unit, 1.0), jnp.inf)
     return jnp.min(ratio)
@@ -94,6 +94,22 @@ def speed_gain(
     kappa_p = 1.0 / (1.0 + jnp.maximum(safety_potential, 0.0) / slow_potential)
     cap = jnp.maximum(kappa_alpha * kappa_p, speed_floor) * speed_cap
     return jnp.where(raw_speed > cap, safe_div(cap, raw_speed), 1.0)
+
+
+def approach_ramp(margin: jax.Array, stop: jax.Array, on: jax.Array) -> jax.Array:
+    """Share in [0, 1] of the operator's motion towards a constraint kept at ``margin``: 1 at and above
+    the activation threshold ``on``, falling linearly to 0 at ``stop`` (< on) and below."""
+    return jnp.clip((margin - stop) / (on - stop), 0.0, 1.0)
+
+
+def set_rate(cmd: tuple, row: tuple, new_rate) -> tuple:
+    r"""The set-point ``cmd`` (x, y) changed as little as possible so that the rate it asks of one input,
+    :math:`\rho = r \cdot \dot\xi^*` (``row`` r (x, y): the input's row of :math:`\bar J^\star`),
+    becomes ``new_rate(rho)``: :math:`\dot\xi^* - (\rho - \rho')\,r/\|r\|^2`. The motion that
+    leaves this input alone is kept whole."""
+    rho = row[0] * cmd[0] + row[1] * cmd[1]
+    cut = safe_div(rho - new_rate(rho), row[0] * row[0] + row[1] * row[1], 1e-12)
+    return cmd[0] - cut * row[0], cmd[1] - cut * row[1]
 
 
 def step(

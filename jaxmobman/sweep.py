@@ -117,6 +117,7 @@ def run_sweep(
     progress: bool = True,
     log: Callable[[str], None] = print,
     part: tuple[int, int] = (0, 1),
+    controller: PaperController | None = None,
 ) -> dict | None:
     """Run (or resume) a sweep, writing ``out/summary.json`` and ``out/metrics.npz``.
 
@@ -125,6 +126,8 @@ def run_sweep(
         ``config.generator``, chunk by chunk (scenario i from ``fold_in(key, i)``).
       out: output folder (created).
       gains, robot: defaults when None.
+      controller: the controller (default ``PaperController()``, every fix on); recorded in
+        ``summary.json`` as ``controller`` (its name and its switches).
       scenarios: a batch to run instead of drawing (e.g. loaded from a file), N >= config.n.
       resume: keep the finished chunks of an interrupted run with the same configuration.
       part: ``(index, count)``: run only chunks ``index, index + count, ...`` (one part per host
@@ -142,11 +145,16 @@ def run_sweep(
     robot = Robot() if robot is None else robot
     out = Path(out)
     plant = make_plant(config.tier, robot)
-    controller = PaperController()
+    controller = PaperController() if controller is None else controller
     size, devices = tier_chunking(config.tier, config.chunk_size)
     if size < _round_chunk(config.chunk_size):
         log(f"tier {config.tier}: chunks of {size} scenarios ({MJX_MAX_PER_DEVICE} per device at most)")
-    manifest = {"config": config.to_dict(), "gains": gains.to_dict(), "robot": robot.to_dict()}
+    manifest = {
+        "config": config.to_dict(),
+        "gains": gains.to_dict(),
+        "robot": robot.to_dict(),
+        "controller": controller_record(controller),
+    }
     run_id = _digest(manifest)
     chunks_dir = out / "chunks"
     manifest_path = chunks_dir / "manifest.json"
@@ -216,6 +224,7 @@ def run_sweep(
     summary.update(
         seed=config.seed,
         tier=config.tier,
+        controller=controller_record(controller),
         horizon=horizon,
         dt=dt,
         chunk_size=size,
@@ -236,6 +245,15 @@ def run_sweep(
     if count == 1:
         shutil.rmtree(chunks_dir)
     return summary
+
+
+def controller_record(controller) -> dict:
+    """What ``summary.json`` says of the controller: its class, priority and every switch."""
+    record = {"name": type(controller).__name__}
+    for f in dataclasses.fields(controller):
+        value = getattr(controller, f.name)
+        record[f.name] = list(value) if isinstance(value, tuple) else value
+    return record
 
 
 def _chunk_name(start: int, stop: int) -> str:
@@ -281,6 +299,7 @@ def factorial_sweep(
     base: GeneratorConfig | None = None,
     gains: Gains | None = None,
     progress: bool = False,
+    controller: PaperController | None = None,
 ) -> list[dict]:
     """One sweep of ``n`` scenarios per combination of generator settings (a full factorial).
 
@@ -306,7 +325,9 @@ def factorial_sweep(
             summary = json.loads(summary_path.read_text())
         else:
             config = SweepConfig(n=n, seed=seed, generator=generator)
-            summary = run_sweep(config, cell, gains=gains, progress=progress, resume=True, log=lambda s: None)
+            summary = run_sweep(
+                config, cell, gains=gains, progress=progress, resume=True, log=lambda s: None, controller=controller
+            )
         rows.append({**settings, "summary": summary})
     return rows
 

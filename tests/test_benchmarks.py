@@ -16,7 +16,7 @@ from benchmarks import numpy_controller as nc
 
 @pytest.mark.parametrize("form", [nc.rollout_unrolled, nc.rollout_matrix])
 def test_numpy_baselines_match_jaxmobman_in_float64(x64, key, form):
-    robot, gains, plant, ctrl = jm.Robot(), jm.Gains(), jm.KinematicPlant(), jm.PaperController()
+    robot, gains, plant, ctrl = jm.Robot(), jm.Gains(), jm.KinematicPlant(), jm.PaperController.original()
     batch = jm.random_scenarios(key, 16, GeneratorConfig(horizon=600, aggressiveness=0.8), robot)
     traj = jm.batch_rollout(plant, ctrl, robot, gains, batch)
     assert int(np.sum(np.asarray(traj.active) == 0)) > 50  # obstacle avoidance is exercised
@@ -39,11 +39,16 @@ def test_bench_quick_writes_a_record_with_its_ratios(tmp_path):
         "numpy_matrix_env_steps_per_s",
         "python_loop_env_steps_per_s",
         "ratio_vs_numpy",
+        "ratio_default_vs_2006",
+        "controllers",
         "compile_s",
         "peak_rss_mb",
         "machine",
     ):
         assert key in record, key
     assert record["env_steps_per_s"] > 0 and record["compile_s"] > 0
-    assert record["ratio_vs_numpy"] == pytest.approx(record["env_steps_per_s"] / record["numpy_env_steps_per_s"])
+    # The NumPy baseline is the 2006 form's arithmetic: the ratio compares it with the same controller.
+    same = record["controllers"]["paper-2006"]["env_steps_per_s"]
+    assert record["ratio_vs_numpy"] == pytest.approx(same / record["numpy_env_steps_per_s"])
+    assert record["env_steps_per_s"] == record["controllers"]["paper"]["env_steps_per_s"]
     assert record["machine"]["cores"] >= 1

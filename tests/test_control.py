@@ -57,14 +57,21 @@ def test_redundancy_term_does_not_increase_active_potential(x64, obstacle):
     assert float(jnp.linalg.norm(jm.jacobian_bar(robot, q) @ out.u_red)) < 1e-10
 
 
-def test_command_realises_the_operational_law_exactly(x64, rng):
+@pytest.mark.parametrize(
+    "controller", [jm.PaperController(acceleration_guard=False), jm.PaperController.original()], ids=str
+)
+def test_command_realises_the_operational_law_exactly(x64, rng, controller):
+    """The redundancy term, however alpha scales it (rated speeds, rated accelerations), adds nothing
+    at the end-effector. (The acceleration guard, when it acts, does: it is tested apart.)"""
     robot, gains = jm.Robot(), jm.Gains()
     for _ in range(10):
         q = jnp.asarray(np.r_[rng.uniform(-2, 2), rng.uniform(0.4, 2.0), 0.0, 0.0, rng.uniform(-3, 3), 0, 0])
-        state = CTRL.init(robot, gains, q, 1)
+        state = controller.init(robot, gains, q, 1)
         offset = jnp.asarray(rng.normal(size=2) * 0.01)
         state = state._replace(filter=state.filter._replace(xi_ref=state.filter.xi_ref + offset))
-        _, out = _step(robot, gains, q, rng.normal(size=2) * 0.1, [(0.6, 0.2)], state)
+        obstacles = jnp.asarray([(0.6, 0.2)], q.dtype)
+        xi_dot = jnp.asarray(rng.normal(size=2) * 0.1, q.dtype)
+        _, out = controller.step(robot, gains, state, q, xi_dot, obstacles, jnp.ones(1, bool), 0.01)
         # J̄ u = xi_dot_f + W (xi*_f - xi): the redundancy term adds nothing at the end-effector.
         target = out.xi_dot_f + gains.W * (out.xi_ref - out.xi)
         np.testing.assert_allclose(jm.jacobian_bar(robot, q) @ out.u, target, atol=1e-10)

@@ -14,15 +14,16 @@ import jaxmobman as jm
 from jaxmobman._util import ordered_sum
 from jaxmobman.control import ReferenceController
 from jaxmobman.kinematics import arm_terms, jbar_columns, weighted_pinv_rows
-from jaxmobman.potentials import PotentialParams, potential_terms, potentials
+from jaxmobman.potentials import PotentialParams, arm_manipulability, potential_terms, potentials
 from jaxmobman.scenario import GeneratorConfig
 
 PLANT = jm.KinematicPlant()
 
 
-def test_hand_derived_potential_gradients_match_autodiff(x64, rng):
+@pytest.mark.parametrize("joint_barrier", [True, False], ids=["barrier", "bowl"])
+def test_hand_derived_potential_gradients_match_autodiff(x64, rng, joint_barrier):
     robot = jm.Robot(arm_mount=(0.2, -0.05))
-    params = PotentialParams(jnp.asarray(0.6))
+    params = PotentialParams(jnp.asarray(0.6), jnp.asarray(0.55), joint_barrier)
     for _ in range(30):
         q = rng.uniform(-2.6, 2.6, 7)  # some beyond the joint limits (the bowl's floor branch)
         q[2:4] = rng.uniform(-1, 1, 2)
@@ -34,6 +35,7 @@ def test_hand_derived_potential_gradients_match_autodiff(x64, rng):
         jac = jax.jacobian(potentials, argnums=1)(robot, q, obstacles, mask, params)
         np.testing.assert_allclose(terms.gradient(), jac, rtol=1e-9, atol=1e-10)
         np.testing.assert_allclose(terms.manipulability, jm.manipulability(robot, q), rtol=1e-12)
+        np.testing.assert_allclose(terms.arm_manipulability, arm_manipulability(robot, q), rtol=1e-10, atol=1e-14)
 
 
 def test_scalar_pinv_equals_matrix_pinv(x64, rng):
@@ -46,13 +48,15 @@ def test_scalar_pinv_equals_matrix_pinv(x64, rng):
         np.testing.assert_allclose(np.array(rows, dtype=float), expected, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("form", ["default", "2006"])
 @pytest.mark.parametrize("layout", ["uniform", "corridor"])
-def test_fast_controller_gives_the_reference_trajectories(x64, key, layout):
+def test_fast_controller_gives_the_reference_trajectories(x64, key, layout, form):
     robot = jm.Robot()
     gains = jm.Gains(Mx=(1.0, 2.0, 0.5, 1.5), K=(1.2, 0.8, 1.0, 1.1))
     batch = jm.random_scenarios(key, 12, GeneratorConfig(horizon=800, layout=layout, aggressiveness=0.8))
-    fast = jm.batch_rollout(PLANT, jm.PaperController(), robot, gains, batch)
-    ref = jm.batch_rollout(PLANT, ReferenceController(), robot, gains, batch)
+    make = (lambda cls: cls()) if form == "default" else (lambda cls: cls.original())
+    fast = jm.batch_rollout(PLANT, make(jm.PaperController), robot, gains, batch)
+    ref = jm.batch_rollout(PLANT, make(ReferenceController), robot, gains, batch)
     assert int(np.sum(np.asarray(ref.active) == 0)) > 100  # obstacle avoidance is exercised
     for name in fast._fields:
         a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))

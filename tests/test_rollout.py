@@ -89,10 +89,12 @@ def test_metrics_detect_collision_and_joint_limit_violation():
     assert float(m.max_joint_excess) == pytest.approx(0.1, abs=1e-5)
 
 
-def test_paper_mission_avoids_obstacles_with_commands_within_limits():
-    robot = jm.Robot()
+@pytest.mark.parametrize("form", ["default", "2006"])
+def test_paper_mission_avoids_obstacles_with_commands_within_limits(form):
+    robot, gains = jm.Robot(), jm.Gains()
     sc = jm.paper_scenario()
-    traj = jm.rollout(PLANT, CTRL, robot, jm.Gains(), sc)
+    controller = CTRL if form == "default" else jm.PaperController.original()
+    traj = jm.rollout(PLANT, controller, robot, gains, sc)
     m = scenario_metrics(robot, traj, sc.dt)
     assert float(m.min_clearance) > 0.0
     assert float(m.max_abs_u_ratio) <= 1.0 + 1e-5
@@ -102,5 +104,11 @@ def test_paper_mission_avoids_obstacles_with_commands_within_limits():
     assert len(spans) >= 3
     raw = np.linalg.norm(np.asarray(traj.xi_dot_raw), axis=1)
     filt = np.linalg.norm(np.asarray(traj.xi_dot_f), axis=1)
-    # The operator is slowed during the avoidance spans.
-    assert all(np.mean(raw[a:b] - filt[a:b]) > 0.01 for a, b in spans)
+    slowed = [np.mean(raw[a:b] - filt[a:b]) > 0.01 for a, b in spans]
+    if form == "2006":
+        assert all(slowed)  # K_f falls with the potential: the operator is slowed in every span
+    else:
+        # Only the motion towards an obstacle is slowed: where the operator drives past one, not.
+        assert sum(slowed) >= 3
+        assert float(m.min_clearance) >= float(gains.obstacle_stop) - 0.01
+        assert float(m.max_accel_ratio) <= 1.0 + 1e-5

@@ -173,6 +173,13 @@ def test_cli_reproduce_writes_figures_and_trajectory(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["obstacle_avoidance_spans"] >= 3 and not report["collision"]
+    assert report["spans_with_filtered_speed_below_commanded"] >= 3
+    assert report["max_accel_ratio"] <= 1.0 + 1e-5
+    # The 2006 form alongside, with its own figures: slowed in every span, within speed limits.
+    old = report["2006_form"]
+    assert not any(old["controller"]["fixes"].values()) and all(report["controller"]["fixes"].values())
+    assert old["spans_with_filtered_speed_below_commanded"] == old["obstacle_avoidance_spans"] >= 3
+    assert not old["collision"] and (tmp_path / "2006" / "speed_setpoint.png").stat().st_size > 0
 
 
 def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatch):

@@ -1,0 +1,138 @@
+"""The ablation study of the controller's fixes: each alone, all together, all but one, on the same scenarios.
+
+:data:`~jaxmobman.control.FIXES` names the switches of :class:`~jaxmobman.control.PaperController`
+that change how the paper's scheme keeps its constraints. :func:`run_ablation` runs one sweep per
+variant over the *same* scenarios (same seed, so every difference is the controller's):
+
+- ``2006 form``: every fix off (:meth:`PaperController.original`);
+- ``+ fix``: the 2006 form with that one fix on;
+- ``all fixes``: the default controller;
+- ``all but fix``: the default with that one fix off.
+
+Each variant is a sweep folder of its own under ``out/`` (resumed if interrupted, skipped if
+done), so the study can be stopped and continued. :func:`ablation_table` makes the Markdown table
+(rates with 95 % Wilson intervals, speed ratio, tracking, acceleration), and
+:func:`run_factorial` the obstacle density x aggressiveness factorial for the 2006 form and the
+default.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+from jaxmobman._util import atomic_write
+from jaxmobman.control import FIXES, Gains, PaperController
+from jaxmobman.scenario import GeneratorConfig
+from jaxmobman.sweep import SweepConfig, factorial_sweep, run_sweep
+
+#: The rates of the table, in its column order.
+TABLE_RATES = ("success", "collision", "joint_limit_violation", "tracking_failure", "accel_violation")
+
+
+def ablation_variants(fixes: tuple[str, ...] = FIXES) -> dict[str, PaperController]:
+    """``{label: controller}``: the 2006 form, each fix alone, every fix, every fix but one."""
+    variants = {"2006 form": PaperController.original()}
+    variants.update({f"+ {name}": PaperController.original(**{name: True}) for name in fixes})
+    variants["all fixes"] = PaperController()
+    variants.update({f"all but {name}": PaperController(**{name: False}) for name in fixes})
+    return variants
+
+
+def _folder(label: str) -> str:
+    return label.replace(" ", "_").replace("+", "plus")
+
+
+def run_ablation(
+    out: str | Path,
+    n: int = 4096,
+    seed: int = 0,
+    generator: GeneratorConfig | None = None,
+    gains: Gains | None = None,
+    variants: dict[str, PaperController] | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """One sweep of the same ``n`` scenarios per variant; returns ``[{"label", "controller", "summary"}]``
+    and writes them to ``out/results.json``."""
+    out = Path(out)
+    variants = ablation_variants() if variants is None else variants
+    generator = GeneratorConfig() if generator is None else generator
+    rows = []
+    for k, (label, controller) in enumerate(variants.items()):
+        cell = out / _folder(label)
+        summary_path = cell / "summary.json"
+        config = SweepConfig(n=n, seed=seed, generator=generator)
+        if summary_path.exists() and json.loads(summary_path.read_text()).get("n") == n:
+            summary = json.loads(summary_path.read_text())
+        else:
+            summary = run_sweep(
+                config, cell, gains=gains, progress=False, resume=True, log=lambda s: None, controller=controller
+            )
+        log(f"[{k + 1}/{len(variants)}] {label}: success {summary['success_rate']:.4f}")
+        rows.append({"label": label, "fixes": controller.fixes(), "summary": summary})
+    atomic_write(out / "results.json", lambda f: f.write(json.dumps(rows, indent=1).encode()))
+    return rows
+
+
+def _rate(summary: dict, name: str, digits: int = 4) -> str:
+    lo, hi = summary[f"{name}_ci95"]
+    return f"{summary[f'{name}_rate']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def ablation_table(rows: list[dict]) -> str:
+    """A Markdown table of the study: one row per variant."""
+    head = [
+        "variant",
+        *(f"{r.replace('_', ' ')} [95 % CI]" for r in TABLE_RATES),
+        "speed ratio",
+        "tracking RMSE mean [mm]",
+        "max accel ratio p95",
+        "accel guard steps",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        s = row["summary"]
+        cells = [
+            row["label"],
+            *(_rate(s, r) for r in TABLE_RATES),
+            f"{s['speed_ratio_mean']:.3f}",
+            f"{1000 * s['tracking_rmse_mean']:.2f}",
+            f"{s['max_accel_ratio_p95']:.2f}",
+            f"{100 * s.get('accel_guard_fraction_mean', 0.0):.2f} %",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def run_factorial(
+    out: str | Path,
+    n: int = 1024,
+    seed: int = 0,
+    fills: tuple[float, ...] = (0.25, 0.5, 1.0),
+    aggressiveness: tuple[float, ...] = (0.2, 0.5, 0.8),
+    gains: Gains | None = None,
+) -> dict[str, list[dict]]:
+    """The obstacle density x aggressiveness factorial for the 2006 form and the default controller:
+    ``{"2006 form": rows, "all fixes": rows}`` (rows as :func:`~jaxmobman.sweep.factorial_sweep`)."""
+    factors = {"obstacle_fill": list(fills), "aggressiveness": list(aggressiveness)}
+    forms = {"2006 form": PaperController.original(), "all fixes": PaperController()}
+    result = {}
+    for label, controller in forms.items():
+        result[label] = factorial_sweep(
+            factors, n, Path(out) / _folder(label), seed=seed, gains=gains, controller=controller
+        )
+    return result
+
+
+def factorial_table(result: dict[str, list[dict]], rates: tuple[str, ...] = ("success", "collision")) -> str:
+    """A Markdown table of :func:`run_factorial`: one row per cell, the forms side by side."""
+    labels = list(result)
+    head = ["obstacle fill", "aggressiveness"] + [f"{r} ({label})" for r in rates for label in labels]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for cells in zip(*(result[label] for label in labels)):
+        first = cells[0]
+        row = [f"{first['obstacle_fill']}", f"{first['aggressiveness']}"]
+        row += [_rate(cell["summary"], r, 3) for r in rates for cell in cells]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
