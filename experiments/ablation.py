@@ -5,7 +5,9 @@
 
 A thin wrapper of :mod:`jaxmobman.ablation`: the 2006 form, each fix alone, every fix and every fix
 but one, each a sweep of the same ``--n`` scenarios (seed ``--seed``); then the obstacle density x
-aggressiveness factorial for the 2006 form and the default (``--factorial-n`` scenarios a cell).
+aggressiveness factorial for the 2006 form and the default (``--factorial-n`` scenarios a cell), and
+both on operators and fields well beyond the generator's defaults (``--hard-n`` scenarios each,
+:data:`jaxmobman.ablation.HARD_GENERATORS`; ``hard.md``).
 Writes ``results.json``, ``table.md``, ``factorial.json``, ``factorial.md``, ``ablation.png`` and
 ``factorial_<form>.png``. An interrupted run resumes where it stopped.
 """
@@ -26,9 +28,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=4096, help="scenarios per variant (default 4096)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--factorial-n", type=int, default=1024, help="scenarios per factorial cell (0: skip)")
+    parser.add_argument("--hard-n", type=int, default=1024, help="scenarios per hard field and form (0: skip)")
     args = parser.parse_args(argv)
-    if args.n < 1 or args.factorial_n < 0:
-        parser.error("--n must be >= 1 and --factorial-n >= 0")
+    if args.n < 1 or args.factorial_n < 0 or args.hard_n < 0:
+        parser.error("--n must be >= 1, --factorial-n and --hard-n >= 0")
 
     from jaxmobman import ablation, plots
 
@@ -51,6 +54,12 @@ def main(argv: list[str] | None = None) -> int:
             fig_f.tight_layout()
             fig_f.savefig(out / f"factorial_{label.replace(' ', '_')}.png", dpi=110)
             plt.close(fig_f)
+        print(text)
+    if args.hard_n:
+        hard = ablation.run_hard(out / "hard", n=args.hard_n, seed=args.seed)
+        (out / "hard.json").write_text(json.dumps(hard, indent=1))
+        text = ablation.hard_table(hard)
+        (out / "hard.md").write_text(text + "\n")
         print(text)
     print(f"wrote {out}/table.md, results.json, ablation.png" + (", factorial.md" if args.factorial_n else ""))
     return 0

@@ -112,6 +112,7 @@ def run_factorial(
     fills: tuple[float, ...] = (0.25, 0.5, 1.0),
     aggressiveness: tuple[float, ...] = (0.2, 0.5, 0.8),
     gains: Gains | None = None,
+    base: GeneratorConfig | None = None,
 ) -> dict[str, list[dict]]:
     """The obstacle density x aggressiveness factorial for the 2006 form and the default controller:
     ``{"2006 form": rows, "all fixes": rows}`` (rows as :func:`~jaxmobman.sweep.factorial_sweep`)."""
@@ -120,9 +121,55 @@ def run_factorial(
     result = {}
     for label, controller in forms.items():
         result[label] = factorial_sweep(
-            factors, n, Path(out) / _folder(label), seed=seed, gains=gains, controller=controller
+            factors, n, Path(out) / _folder(label), seed=seed, base=base, gains=gains, controller=controller
         )
     return result
+
+
+#: Operators and obstacle fields well beyond the generator's defaults (12 slots filled at 0.8, a 4 m
+#: field free within 1 m, aggressiveness 0.5, full stick 0.5 m/s).
+HARD_GENERATORS = {
+    "dense, aggressive, fast stick": GeneratorConfig(
+        n_obstacles=24, obstacle_fill=1.0, extent=3.0, free_radius=0.7, aggressiveness=1.0, max_speed=1.0
+    ),
+    "corridor, aggressive": GeneratorConfig(layout="corridor", n_obstacles=24, obstacle_fill=1.0, aggressiveness=1.0),
+    "clusters, dense, aggressive": GeneratorConfig(
+        layout="clusters", n_obstacles=24, obstacle_fill=1.0, extent=2.5, free_radius=0.6, aggressiveness=1.0
+    ),
+}
+
+
+def run_hard(out: str | Path, n: int = 1024, seed: int = 0, gains: Gains | None = None) -> dict[str, dict]:
+    """The 2006 form and the default on each of :data:`HARD_GENERATORS`:
+    ``{field: {"2006 form": summary, "all fixes": summary}}``."""
+    forms = {"2006 form": PaperController.original(), "all fixes": PaperController()}
+    result = {}
+    for name, generator in HARD_GENERATORS.items():
+        result[name] = {}
+        for label, controller in forms.items():
+            cell = Path(out) / _folder(f"{name} {label}").replace(",", "")
+            config = SweepConfig(n=n, seed=seed, generator=generator)
+            summary_path = cell / "summary.json"
+            if summary_path.exists() and json.loads(summary_path.read_text()).get("n") == n:
+                result[name][label] = json.loads(summary_path.read_text())
+            else:
+                result[name][label] = run_sweep(
+                    config, cell, gains=gains, progress=False, resume=True, log=lambda s: None, controller=controller
+                )
+    return result
+
+
+def hard_table(result: dict[str, dict]) -> str:
+    """A Markdown table of :func:`run_hard`: one row per field and form."""
+    rates = ("success", "collision", "joint_limit_violation", "tracking_failure", "accel_violation")
+    head = ["scenarios", "form", *(r.replace("_", " ") for r in rates), "speed ratio", "max accel ratio p95"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, forms in result.items():
+        for label, s in forms.items():
+            cells = [name, label, *(_rate(s, r, 3) for r in rates)]
+            cells += [f"{s['speed_ratio_mean']:.3f}", f"{s['max_accel_ratio_p95']:.2f}"]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def factorial_table(result: dict[str, list[dict]], rates: tuple[str, ...] = ("success", "collision")) -> str:

@@ -342,7 +342,7 @@ def tangential_command(
 
 
 def acceleration_alpha(
-    alpha: jax.Array, ceiling: jax.Array, u_p: jax.Array, u_red: jax.Array, u_prev: jax.Array, du_max: jax.Array
+    alpha: jax.Array, u_p: jax.Array, u_red: jax.Array, u_prev: jax.Array, du_max: jax.Array
 ) -> jax.Array:
     r"""The redundancy scaling closest to ``alpha`` for which the command respects rated accelerations.
 
@@ -351,17 +351,18 @@ def acceleration_alpha(
     the command from the previous step's :math:`u^-` gives, per input,
     :math:`|\lambda u_{red,i} - c_i| \le \delta_i` with :math:`c_i = u^-_i - u_{p,i}` (the
     redundancy that would leave input i unchanged) and :math:`\delta_i = \dot u_{max,i}\Delta t`,
-    an interval of :math:`\lambda`. Where no :math:`\lambda \in [0, \lambda_{max}]` meets it
+    an interval of :math:`\lambda`. Where no :math:`\lambda \in [0, \alpha]` meets it
     (the operational term alone breaks that input's rated acceleration, or the redundancy cannot
     reach back far enough: its least change :math:`b_i = \min_\lambda |\lambda u_{red,i} - c_i|`
     exceeds :math:`\delta_i`), its budget becomes :math:`\delta_i + 2(b_i - \delta_i)`, as
     much again above its best as the best is above the rated change: it asks no more than is
     possible, still pulls towards its best, and the bound stays continuous in :math:`b_i`.
     The result is ``alpha`` clipped into the intersection of the intervals (their midpoint if
-    they still do not meet), then into :math:`[0, \lambda_{max}]` with
-    :math:`\lambda_{max}` = ``ceiling`` (:math:`\min(\alpha_{scale}, \alpha_{max})` for the rated
-    speeds): the rated speeds always win, while a damped bound of :meth:`PaperController.input_bounds`
-    is reached at the rated deceleration. Scaling keeps :math:`u_{red}` in the null space: the
+    they still do not meet), then into :math:`[0, \alpha]`, ``alpha`` being
+    :math:`\min(\alpha_{scale}, \alpha_{max})`: the rated speeds, and the damped bounds of
+    :meth:`PaperController.input_bounds` when they are on, always win. (Letting the redundancy
+    exceed the damped bounds to smooth the command was measured: it used u_red to absorb jumps of
+    u_p and drove the platform into an obstacle.) Scaling keeps :math:`u_{red}` in the null space: the
     end-effector is not disturbed, only the redundancy is slowed. From rest it ramps the
     redundancy up at the rated accelerations; when :math:`u_{red}` turns quickly it holds the
     command back likewise.
@@ -369,14 +370,14 @@ def acceleration_alpha(
     moving = jnp.abs(u_red) > 1e-12
     safe = jnp.where(moving, u_red, 1.0)
     c = u_prev - u_p
-    best = jnp.abs(jnp.clip(c / safe, 0.0, ceiling) * u_red - c)  # least |lambda u_red - c| on [0, ceiling]
+    best = jnp.abs(jnp.clip(c / safe, 0.0, alpha) * u_red - c)  # least |lambda u_red - c| on [0, alpha]
     best = jnp.where(moving, best, jnp.abs(c))
     delta = du_max + 2.0 * jnp.maximum(best - du_max, 0.0)
     b1, b2 = (c - delta) / safe, (c + delta) / safe
     lo = jnp.max(jnp.where(moving, jnp.minimum(b1, b2), -UNBOUNDED))
     hi = jnp.min(jnp.where(moving, jnp.maximum(b1, b2), UNBOUNDED))
     lam = jnp.where(lo <= hi, jnp.clip(alpha, lo, hi), 0.5 * (lo + hi))
-    return jnp.clip(lam, 0.0, ceiling)
+    return jnp.clip(lam, 0.0, alpha)
 
 
 #: The named improvements on the 2006 form, each a boolean field of :class:`PaperController`.
@@ -408,7 +409,7 @@ class PaperController:
         values unchanged; see :mod:`jaxmobman.arbitration`). Used by gain tuning.
       joint_barrier: the C² joint-limit barrier
         (:func:`~jaxmobman.potentials.joint_limit_barrier`) instead of the bowl
-        :math:`s^2/\\max(1 - s^2, 0.05)`, whose gradient jumps 20-fold 0.063 rad from the limit.
+        :math:`s^2/\max(1 - s^2, 0.05)`, whose gradient jumps 20-fold 0.063 rad from the limit.
       directional_slowing: the set-point filter bounds the part of the operator's motion that
         drives the platform towards an obstacle or a joint towards its limit by the damped rated
         speeds of :meth:`input_bounds`, which fall linearly from the activation threshold to 0 at
@@ -417,7 +418,7 @@ class PaperController:
         safety potential, but never below ``speed_floor`` of the cap, so the operator can push
         the platform into an obstacle.
       damped_alpha: :math:`\alpha_{scale}` keeps :math:`u_p + \alpha u_{red}` within the damped
-        rated speeds of :meth:`input_bounds` rather than :math:`\\pm u_{max}`, so the redundancy
+        rated speeds of :meth:`input_bounds` rather than :math:`\pm u_{max}`, so the redundancy
         spent on one constraint never drives the platform into an obstacle or a joint past its
         limit (the paper's scheme has one active constraint; this keeps the others).
       regularised_tangent: the tangential component with ``tangent_eps``
@@ -432,8 +433,11 @@ class PaperController:
         cannot, when the operational term itself changes too fast (fast arm motion changing
         :math:`\bar J^\star`); the end-effector then falls behind for a step and the feedback
         term catches up. How often it acts is recorded (``accel_guard_fraction``).
-      arm_manipulability: the manipulability indicator :math:`\\min(w, |w_b|)`, which sees the
-        arm's own singularity (:func:`~jaxmobman.potentials.manipulability_indicator`).
+      arm_manipulability: the manipulability indicator :math:`\min(w, |w_b|)`, which sees the
+        arm's own singularity (:func:`~jaxmobman.potentials.manipulability_indicator`). Manipulability is
+        the default constraint, active whenever no other is, so its indicator changes no command:
+        it makes the recorded indicators (and a study of how close to singular the system runs)
+        honest.
     """
 
     priority: tuple[int, ...] = arbitration.DEFAULT_PRIORITY
@@ -589,7 +593,12 @@ class PaperController:
         return gains.tangent_eps if self.regularised_tangent else 0.0
 
     def input_bounds(
-        self, robot: Robot, gains: Gains, q: jax.Array, clearance: jax.Array, n_dot_h: jax.Array
+        self,
+        robot: Robot,
+        gains: Gains,
+        q: jax.Array,
+        clearance: jax.Array,
+        n_dot_h: jax.Array,
     ) -> tuple[jax.Array, jax.Array]:
         r"""The rated speeds damped by the safety constraints: ``(u_lower, u_upper)``, each (4,).
 
@@ -694,14 +703,13 @@ class PaperController:
         self, robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi, dt, bounds
     ):
         """alpha scaling, the control law u = u_p + alpha u_red, the last guard, and the outputs."""
-        a_scale = alpha_scale(u_p, u_red, robot.u_max)
-        alpha = jnp.minimum(a_scale, gains.alpha_max)
-        ceiling = alpha
         if self.damped_alpha:
             a_scale = alpha_scale(u_p, u_red, bounds[1], bounds[0])
-            alpha = jnp.minimum(a_scale, gains.alpha_max)
+        else:
+            a_scale = alpha_scale(u_p, u_red, robot.u_max)
+        alpha = jnp.minimum(a_scale, gains.alpha_max)
         if self.rated_acceleration:
-            alpha = acceleration_alpha(alpha, ceiling, u_p, u_red, state.u_prev, robot.u_dot_max * dt)
+            alpha = acceleration_alpha(alpha, u_p, u_red, state.u_prev, robot.u_dot_max * dt)
         # The control law of section 3: eq. 3 (redundant_solution) with u0 scaled by alpha, from the
         # two terms already computed, so the limits alpha_scale guarantees hold exactly for u.
         u = u_p + alpha * u_red

@@ -204,7 +204,8 @@ def factorial_rates_figure(
             ys = np.array([r["summary"][f"{rate}_rate"] for r in sel])
             ci = np.array([r["summary"][f"{rate}_ci95"] for r in sel])
             label = f"{series} = {g}" if series else None
-            ax.errorbar(xs, ys, yerr=[ys - ci[:, 0], ci[:, 1] - ys], marker="o", capsize=3, label=label)
+            yerr = np.maximum([ys - ci[:, 0], ci[:, 1] - ys], 0.0)
+            ax.errorbar(xs, ys, yerr=yerr, marker="o", capsize=3, label=label)
         ax.set_xlabel(x)
         ax.set_title(f"{rate} rate")
         ax.grid(alpha=0.3)
@@ -228,7 +229,9 @@ def ablation_figure(
         values = np.array([r["summary"][f"{rate}_rate"] for r in rows])
         ci = np.array([r["summary"][f"{rate}_ci95"] for r in rows])
         colours = ["tab:red" if lab == "2006 form" else "tab:blue" if lab == "all fixes" else "0.35" for lab in labels]
-        ax.errorbar(values, y, xerr=[values - ci[:, 0], ci[:, 1] - values], fmt="none", ecolor=colours, capsize=2)
+        xerr = np.maximum([values - ci[:, 0], ci[:, 1] - values], 0.0)  # Wilson bounds round past 0 and 1
+        for k, colour in enumerate(colours):
+            ax.errorbar(values[k], y[k], xerr=xerr[:, k : k + 1], fmt="none", ecolor=colour, capsize=2)
         ax.scatter(values, y, c=colours, s=14, zorder=3)
         ax.set_title(rate.replace("_", " ") + " rate", fontsize=9)
         ax.grid(alpha=0.3)

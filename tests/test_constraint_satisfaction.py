@@ -158,15 +158,7 @@ def test_acceleration_alpha_keeps_the_command_within_rated_changes(rng):
         u_p = u_prev + rng.uniform(-1, 1, 4) * du * 0.5  # the operational term within its budget
         u_red = rng.normal(size=4) * 10 ** rng.uniform(-2, 0.5)
         target = float(rng.uniform(0, 1.5))
-        lam = float(
-            acceleration_alpha(
-                jnp.asarray(target),
-                jnp.asarray(target),
-                *map(jnp.asarray, (u_p, u_red)),
-                jnp.asarray(u_prev),
-                jnp.asarray(du),
-            )
-        )
+        lam = float(acceleration_alpha(*map(jnp.asarray, (target, u_p, u_red, u_prev, du))))
         assert 0.0 <= lam <= target + 1e-6
         # lambda = 0 always meets the bound here, so the result must too.
         assert np.all(np.abs(u_p + lam * u_red - u_prev) <= du * (1 + 1e-4) + 1e-7)
