@@ -18,6 +18,13 @@ _COLOURS = {
 }
 
 
+def interval_errors(values, intervals) -> np.ndarray:
+    """Error-bar lengths (2, n) below and above ``values`` (n,) of their ``intervals`` (n, 2), never
+    negative (a Wilson bound computed apart may round past a rate of 0 or 1)."""
+    values, intervals = np.asarray(values, float), np.asarray(intervals, float).reshape(-1, 2)
+    return np.maximum(np.stack([values - intervals[:, 0], intervals[:, 1] - values]), 0.0)
+
+
 def active_spans(active: np.ndarray, index: int) -> list[tuple[int, int]]:
     """``[(start, stop), ...]`` step ranges where constraint ``index`` is active."""
     on = np.concatenate([[False], np.asarray(active) == index, [False]])
@@ -204,8 +211,7 @@ def factorial_rates_figure(
             ys = np.array([r["summary"][f"{rate}_rate"] for r in sel])
             ci = np.array([r["summary"][f"{rate}_ci95"] for r in sel])
             label = f"{series} = {g}" if series else None
-            yerr = np.maximum([ys - ci[:, 0], ci[:, 1] - ys], 0.0)
-            ax.errorbar(xs, ys, yerr=yerr, marker="o", capsize=3, label=label)
+            ax.errorbar(xs, ys, yerr=interval_errors(ys, ci), marker="o", capsize=3, label=label)
         ax.set_xlabel(x)
         ax.set_title(f"{rate} rate")
         ax.grid(alpha=0.3)
@@ -229,7 +235,7 @@ def ablation_figure(
         values = np.array([r["summary"][f"{rate}_rate"] for r in rows])
         ci = np.array([r["summary"][f"{rate}_ci95"] for r in rows])
         colours = ["tab:red" if lab == "2006 form" else "tab:blue" if lab == "all fixes" else "0.35" for lab in labels]
-        xerr = np.maximum([values - ci[:, 0], ci[:, 1] - values], 0.0)  # Wilson bounds round past 0 and 1
+        xerr = interval_errors(values, ci)
         for k, colour in enumerate(colours):
             ax.errorbar(values[k], y[k], xerr=xerr[:, k : k + 1], fmt="none", ecolor=colour, capsize=2)
         ax.scatter(values, y, c=colours, s=14, zorder=3)
@@ -316,9 +322,17 @@ def dynamics_gap_figure(report: dict, arrays: dict, scenarios=None, path: str | 
         s = report["tiers"][tier]["summary"]
         ys = np.array([s[f"{r}_rate"] for r in rates])
         cis = [s.get(f"{r}_ci95", [s[f"{r}_rate"]] * 2) for r in rates]
-        err = np.array([[y - c[0], c[1] - y] for y, c in zip(ys, cis)]).T
         xs = np.arange(len(rates)) + (k - (len(tiers) - 1) / 2) * width
-        ax.bar(xs, ys, width, yerr=err, capsize=3, color=_TIER_COLOURS.get(tier, None), alpha=0.75, label=tier)
+        ax.bar(
+            xs,
+            ys,
+            width,
+            yerr=interval_errors(ys, cis),
+            capsize=3,
+            color=_TIER_COLOURS.get(tier, None),
+            alpha=0.75,
+            label=tier,
+        )
     ax.set_xticks(np.arange(len(rates)), [r.replace("_", " ") for r in rates], fontsize=8)
     ax.set_ylabel("rate (95 % interval)")
     ax.set_title(f"Outcomes of the same {report['n']} scenarios")

@@ -207,6 +207,11 @@ _SUMMARY_KEYS = (
     "min_clearance_p05",
     "torque_saturation_fraction_mean",
     "speed_ratio_mean",
+    "accel_violation_rate",
+    "accel_violation_ci95",
+    "max_accel_ratio_p95",
+    "max_applied_accel_ratio_p95",
+    "accel_guard_fraction_mean",
 )
 
 
@@ -227,6 +232,9 @@ def format_report(report: dict) -> str:
         ("tracking failure rate", lambda e: f"{e['summary']['tracking_failure_rate']:.4f}"),
         ("tracking RMSE mean [mm]", lambda e: f"{1e3 * e['summary']['tracking_rmse_mean']:.2f}"),
         ("torque saturation (share)", lambda e: f"{e['summary']['torque_saturation_fraction_mean']:.4f}"),
+        ("accel violation rate (from rest)", lambda e: f"{e['summary']['accel_violation_rate']:.4f}"),
+        ("max accel ratio p95, sent", lambda e: f"{e['summary']['max_accel_ratio_p95']:.2f}"),
+        ("max accel ratio p95, realised", lambda e: f"{e['summary']['max_applied_accel_ratio_p95']:.2f}"),
         ("lag v / omega [steps]", lambda e: f"{e['lag_steps']['v']} / {e['lag_steps']['omega']}"),
         ("slip |omega| mean [rad/s]", lambda e: f"{e['slip']['omega_abs_mean']:.4f}"),
         ("EE deviation mean [mm]", lambda e: f"{1e3 * e['deviation']['mean_m']:.1f}" if "deviation" in e else "-"),
