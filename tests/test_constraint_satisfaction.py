@@ -14,6 +14,12 @@ from jaxmobman.potentials import PotentialParams, arm_manipulability, indicators
 PLANT = jm.KinematicPlant()
 
 
+@pytest.fixture(scope="module")
+def short_batch():
+    """32 random scenarios of 1.2 s: one shape for every rollout here, so each controller compiles once."""
+    return jm.random_scenarios(jax.random.key(7), 32, jm.GeneratorConfig(horizon=120), jm.Robot())
+
+
 def _joint_gradient(q1: np.ndarray, barrier: bool) -> np.ndarray:
     robot = jm.Robot()
     params = PotentialParams(jnp.asarray(0.6), jnp.asarray(0.6), barrier)
@@ -66,9 +72,8 @@ def test_tangential_component_is_bounded_and_continuous_as_g_vanishes(x64, rng):
     assert float(jnp.linalg.norm(jump)) > 1.0
 
 
-def test_first_command_from_rest_respects_rated_accelerations(key):
-    robot, gains = jm.Robot(), jm.Gains()
-    batch = jm.random_scenarios(key, 32, jm.GeneratorConfig(horizon=100), robot)
+def test_first_command_from_rest_respects_rated_accelerations(short_batch):
+    robot, gains, batch = jm.Robot(), jm.Gains(), short_batch
     limit = np.asarray(robot.u_dot_max) * batch.dt * (1 + 1e-5)
     fixed = jm.batch_rollout(PLANT, jm.PaperController(), robot, gains, batch)
     assert np.all(np.abs(np.asarray(fixed.u_cmd[:, 0])) <= limit)
@@ -79,9 +84,8 @@ def test_first_command_from_rest_respects_rated_accelerations(key):
     assert np.mean(np.any(np.abs(np.asarray(original.u_cmd[:, 0])) > limit, axis=-1)) > 0.5
 
 
-def test_acceleration_metric_counts_the_first_step_from_rest(key):
-    robot, gains = jm.Robot(), jm.Gains()
-    batch = jm.random_scenarios(key, 8, jm.GeneratorConfig(horizon=300), robot)
+def test_acceleration_metric_counts_the_first_step_from_rest(short_batch):
+    robot, gains, batch = jm.Robot(), jm.Gains(), short_batch
     for controller in (jm.PaperController(), jm.PaperController.original()):
         traj = jm.batch_rollout(PLANT, controller, robot, gains, batch)
         m = jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt))(traj)

@@ -115,7 +115,12 @@ def test_check_grads_controller_step(x64):
         return out.u
 
     check_grads(
-        f, (q, gains.W, gains.K, jnp.asarray([0.12, 0.05])), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5
+        jax.jit(f),
+        (q, gains.W, gains.K, jnp.asarray([0.12, 0.05])),
+        order=1,
+        modes=("fwd", "rev"),
+        atol=1e-5,
+        rtol=1e-5,
     )
 
 

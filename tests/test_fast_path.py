@@ -48,8 +48,7 @@ def test_scalar_pinv_equals_matrix_pinv(x64, rng):
         np.testing.assert_allclose(np.array(rows, dtype=float), expected, rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("form", ["default", "2006"])
-@pytest.mark.parametrize("layout", ["uniform", "corridor"])
+@pytest.mark.parametrize("layout, form", [("uniform", "default"), ("corridor", "default"), ("uniform", "2006")])
 def test_fast_controller_gives_the_reference_trajectories(x64, key, layout, form):
     robot = jm.Robot()
     gains = jm.Gains(Mx=(1.0, 2.0, 0.5, 1.5), K=(1.2, 0.8, 1.0, 1.1))

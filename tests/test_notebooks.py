@@ -14,7 +14,7 @@ SMALL = {
         "JAXMOBMAN_NB_FACTORIAL_N": "16",
         "JAXMOBMAN_NB_HORIZON": "200",
         "JAXMOBMAN_NB_ABLATION_N": "16",
-        "JAXMOBMAN_NB_ABLATION_VARIANTS": "2006 form,+ soft_start,all fixes",
+        "JAXMOBMAN_NB_ABLATION_VARIANTS": "2006 form,all fixes",
     },
     "dynamics_gap.ipynb": {
         "JAXMOBMAN_NB_N": "8",

@@ -26,7 +26,9 @@ def test_check_grads_of_the_loss_on_short_rollouts(x64, key):
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 3, 40)
     theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS + tu.OPTIONAL_PARAMETERS)
-    check_grads(lambda th: tu.batch_loss(EXACT, robot, base, th, batch), (theta,), order=1, modes=("rev",), eps=1e-6)
+    check_grads(
+        jax.jit(lambda th: tu.batch_loss(EXACT, robot, base, th, batch)), (theta,), order=1, modes=("rev",), eps=1e-6
+    )
 
 
 def test_autodiff_matches_finite_differences_over_a_full_length_rollout(x64):
