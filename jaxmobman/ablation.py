@@ -41,7 +41,18 @@ def ablation_variants(fixes: tuple[str, ...] = FIXES) -> dict[str, PaperControll
 
 
 def _folder(label: str) -> str:
-    return label.replace(" ", "_").replace("+", "plus")
+    return label.replace(" ", "_").replace("+", "plus").replace(",", "")
+
+
+def _sweep_cell(cell: Path, config: SweepConfig, gains: Gains | None, controller: PaperController) -> dict:
+    """The summary of one sweep folder: read when it holds a finished sweep of ``config.n``
+    scenarios, else run (resuming its chunks)."""
+    summary_path = cell / "summary.json"
+    if summary_path.exists():
+        summary = json.loads(summary_path.read_text())
+        if summary.get("n") == config.n:
+            return summary
+    return run_sweep(config, cell, gains=gains, progress=False, resume=True, log=lambda s: None, controller=controller)
 
 
 def run_ablation(
@@ -60,15 +71,7 @@ def run_ablation(
     generator = GeneratorConfig() if generator is None else generator
     rows = []
     for k, (label, controller) in enumerate(variants.items()):
-        cell = out / _folder(label)
-        summary_path = cell / "summary.json"
-        config = SweepConfig(n=n, seed=seed, generator=generator)
-        if summary_path.exists() and json.loads(summary_path.read_text()).get("n") == n:
-            summary = json.loads(summary_path.read_text())
-        else:
-            summary = run_sweep(
-                config, cell, gains=gains, progress=False, resume=True, log=lambda s: None, controller=controller
-            )
+        summary = _sweep_cell(out / _folder(label), SweepConfig(n=n, seed=seed, generator=generator), gains, controller)
         log(f"[{k + 1}/{len(variants)}] {label}: success {summary['success_rate']:.4f}")
         rows.append({"label": label, "fixes": controller.fixes(), "summary": summary})
     atomic_write(out / "results.json", lambda f: f.write(json.dumps(rows, indent=1).encode()))
@@ -147,15 +150,8 @@ def run_hard(out: str | Path, n: int = 1024, seed: int = 0, gains: Gains | None 
     for name, generator in HARD_GENERATORS.items():
         result[name] = {}
         for label, controller in forms.items():
-            cell = Path(out) / _folder(f"{name} {label}").replace(",", "")
-            config = SweepConfig(n=n, seed=seed, generator=generator)
-            summary_path = cell / "summary.json"
-            if summary_path.exists() and json.loads(summary_path.read_text()).get("n") == n:
-                result[name][label] = json.loads(summary_path.read_text())
-            else:
-                result[name][label] = run_sweep(
-                    config, cell, gains=gains, progress=False, resume=True, log=lambda s: None, controller=controller
-                )
+            cell = Path(out) / _folder(f"{name} {label}")
+            result[name][label] = _sweep_cell(cell, SweepConfig(n=n, seed=seed, generator=generator), gains, controller)
     return result
 
 
