@@ -47,14 +47,14 @@ browser:
 
 ## Lint and the default test suite (what CI runs).
 test: $(STAMP) lint browser
-	$(BIN)/pytest -q -m "not slow"
+	$(BIN)/pytest -q -m "not slow" -n auto --dist loadfile
 
 ## The slow cases only.
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m slow
 
 test-all: $(STAMP) lint browser
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n auto --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

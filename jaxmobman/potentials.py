@@ -7,12 +7,14 @@ that the arbitration compares with its thresholds. The constraints, in their def
 constraint          potential P(q)                       indicator
 ==================  ==================================  =====================================
 ``obstacle``        low-obstacle repulsion of O_p        smallest platform clearance [m]
-``joint_limit_qb1`` bowl on qb1                          distance of qb1 to its nearest limit [rad]
-``joint_limit_qb2`` bowl on qb2                          distance of qb2 to its nearest limit [rad]
-``manipulability``  :math:`-\tfrac12\log(w^2 w_b^2)`     manipulability w of :math:`\bar J`
+``joint_limit_qb1`` C² barrier (or bowl) on qb1          distance of qb1 to its nearest limit [rad]
+``joint_limit_qb2`` C² barrier (or bowl) on qb2          distance of qb2 to its nearest limit [rad]
+``manipulability``  :math:`-\tfrac12\log(w^2 w_b^2)`     :math:`\min(w, |w_b|)` (or w of :math:`\bar J`)
 ==================  ==================================  =====================================
 
-Obstacles are low points: only the platform disc must avoid them, the arm passes over.
+Obstacles are low points: only the platform disc must avoid them, the arm passes over. The
+bracketed forms are the 2006 form's (:class:`PotentialParams` ``joint_barrier`` and
+``arm_manipulability`` off).
 """
 
 from __future__ import annotations

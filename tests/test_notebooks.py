@@ -39,7 +39,13 @@ def test_every_notebook_is_listed_and_stored_without_outputs():
         assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), name
 
 
-@pytest.mark.parametrize("name", sorted(SMALL))
+#: Notebooks run only by ``make test-slow`` (what they call is tested in the default suite too).
+SLOW = {"gain_tuning.ipynb"}
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(SMALL)]
+)
 def test_notebook_runs_at_small_size(tmp_path, monkeypatch, name):
     for key, value in SMALL[name].items():
         monkeypatch.setenv(key, value)
