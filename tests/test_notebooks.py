@@ -43,9 +43,7 @@ def test_every_notebook_is_listed_and_stored_without_outputs():
 SLOW = {"gain_tuning.ipynb"}
 
 
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(SMALL)]
-)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(SMALL)])
 def test_notebook_runs_at_small_size(tmp_path, monkeypatch, name):
     for key, value in SMALL[name].items():
         monkeypatch.setenv(key, value)
