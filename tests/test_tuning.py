@@ -31,6 +31,7 @@ def test_check_grads_of_the_loss_on_short_rollouts(x64, key):
     )
 
 
+@pytest.mark.slow  # 2000 float64 steps; the default suite checks gradients on short rollouts
 def test_autodiff_matches_finite_differences_over_a_full_length_rollout(x64):
     robot, base = jm.Robot(), jm.Gains()
     # One 20 s scenario (2000 steps), operator active, obstacles far: no switch of the active
@@ -59,6 +60,7 @@ def test_autodiff_matches_finite_differences_over_a_full_length_rollout(x64):
         assert abs(fd - g[i]) <= 1e-3 * max(abs(fd), 1e-3 * abs(float(loss))), (i, fd, g[i])
 
 
+@pytest.mark.slow  # the relaxation is off by default
 def test_straight_through_relaxation_keeps_the_forward_values(key):
     robot, gains = jm.Robot(), jm.Gains()
     batch = _batch(key, 4, 400, aggressiveness=0.9)
@@ -105,7 +107,8 @@ def test_train_step_compiles_once(key):
     assert tu.loss_and_grad._cache_size() == size
 
 
-@pytest.mark.parametrize("method", ["grad", "cmaes", "random"])
+# Gradient tuning end to end also runs in test_cli_tune_writes_gains_history_and_held_out_summaries.
+@pytest.mark.parametrize("method", [pytest.param("grad", marks=pytest.mark.slow), "cmaes", "random"])
 def test_tuning_lowers_the_held_out_loss(tmp_path, method):
     config = tu.TuneConfig(
         method=method, iterations=12, batch_size=16, n_train=32, n_val=32, horizon=300, validate_every=4, popsize=4
