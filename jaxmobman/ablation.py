@@ -25,7 +25,7 @@ from pathlib import Path
 from jaxmobman._util import atomic_write
 from jaxmobman.control import FIXES, Gains, PaperController
 from jaxmobman.scenario import GeneratorConfig
-from jaxmobman.sweep import SweepConfig, factorial_sweep, run_sweep
+from jaxmobman.sweep import SweepConfig, factorial_sweep, finished_or_run
 
 #: The rates of the table, in its column order.
 TABLE_RATES = ("success", "collision", "joint_limit_violation", "tracking_failure", "accel_violation")
@@ -44,17 +44,6 @@ def _folder(label: str) -> str:
     return label.replace(" ", "_").replace("+", "plus").replace(",", "")
 
 
-def _sweep_cell(cell: Path, config: SweepConfig, gains: Gains | None, controller: PaperController) -> dict:
-    """The summary of one sweep folder: read when it holds a finished sweep of ``config.n``
-    scenarios, else run (resuming its chunks)."""
-    summary_path = cell / "summary.json"
-    if summary_path.exists():
-        summary = json.loads(summary_path.read_text())
-        if summary.get("n") == config.n:
-            return summary
-    return run_sweep(config, cell, gains=gains, progress=False, resume=True, log=lambda s: None, controller=controller)
-
-
 def run_ablation(
     out: str | Path,
     n: int = 4096,
@@ -71,7 +60,9 @@ def run_ablation(
     generator = GeneratorConfig() if generator is None else generator
     rows = []
     for k, (label, controller) in enumerate(variants.items()):
-        summary = _sweep_cell(out / _folder(label), SweepConfig(n=n, seed=seed, generator=generator), gains, controller)
+        summary = finished_or_run(
+            SweepConfig(n=n, seed=seed, generator=generator), out / _folder(label), gains, controller
+        )
         log(f"[{k + 1}/{len(variants)}] {label}: success {summary['success_rate']:.4f}")
         rows.append({"label": label, "fixes": controller.fixes(), "summary": summary})
     atomic_write(out / "results.json", lambda f: f.write(json.dumps(rows, indent=1).encode()))
@@ -151,7 +142,9 @@ def run_hard(out: str | Path, n: int = 1024, seed: int = 0, gains: Gains | None 
         result[name] = {}
         for label, controller in forms.items():
             cell = Path(out) / _folder(f"{name} {label}")
-            result[name][label] = _sweep_cell(cell, SweepConfig(n=n, seed=seed, generator=generator), gains, controller)
+            result[name][label] = finished_or_run(
+                SweepConfig(n=n, seed=seed, generator=generator), cell, gains, controller
+            )
     return result
 
 

@@ -247,6 +247,25 @@ def run_sweep(
     return summary
 
 
+def finished_or_run(
+    config: SweepConfig,
+    out: str | Path,
+    gains: Gains | None = None,
+    controller: PaperController | None = None,
+    progress: bool = False,
+) -> dict:
+    """The summary of the sweep folder ``out``: read when it holds a finished sweep of ``config.n``
+    scenarios, else run (resuming its chunks). Studies made of many sweeps resume cell by cell."""
+    summary_path = Path(out) / "summary.json"
+    if summary_path.exists():
+        summary = json.loads(summary_path.read_text())
+        if summary.get("n") == config.n:
+            return summary
+    return run_sweep(
+        config, out, gains=gains, progress=progress, resume=True, log=lambda s: None, controller=controller
+    )
+
+
 def controller_record(controller) -> dict:
     """What ``summary.json`` says of the controller: its class, priority and every switch."""
     record = {"name": type(controller).__name__}
@@ -320,14 +339,8 @@ def factorial_sweep(
         settings = dict(zip(names, values))
         generator = dataclasses.replace(base, **settings)
         cell = Path(out) / ",".join(f"{k}={v}" for k, v in settings.items())
-        summary_path = cell / "summary.json"
-        if summary_path.exists():
-            summary = json.loads(summary_path.read_text())
-        else:
-            config = SweepConfig(n=n, seed=seed, generator=generator)
-            summary = run_sweep(
-                config, cell, gains=gains, progress=progress, resume=True, log=lambda s: None, controller=controller
-            )
+        config = SweepConfig(n=n, seed=seed, generator=generator)
+        summary = finished_or_run(config, cell, gains=gains, controller=controller, progress=progress)
         rows.append({**settings, "summary": summary})
     return rows
 
