@@ -35,7 +35,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE.parent) not in sys.path:
     sys.path.insert(0, str(HERE.parent))
 
-from benchmarks.throughput import _best  # noqa: E402
+from jaxmobman.bench.throughput import _best  # noqa: E402
 
 #: MJX settings measured (label -> MJXPlant keyword arguments).
 MJX_VARIANTS = {
@@ -116,8 +116,8 @@ def measure_tier(tier: str, n: int, horizon: int, repeats: int, **settings) -> d
     import numpy as np
 
     import jaxmobman as jm
+    from jaxmobman.closed_loop import chunk_runner
     from jaxmobman.mjx_plant import make_physical_plant
-    from jaxmobman.rollout import chunk_runner
     from jaxmobman.sweep import sweep_function, tier_chunking
 
     robot, gains = jm.Robot(), jm.Gains()
@@ -170,7 +170,7 @@ def agreement(n: int = 32, horizon: int = 300) -> dict:
     import numpy as np
 
     import jaxmobman as jm
-    from jaxmobman.rollout import batch_rollout
+    from jaxmobman.closed_loop import batch_rollout
 
     robot = jm.Robot()
     sc = _scenarios(n, horizon)
@@ -204,7 +204,7 @@ def run(
 ) -> dict:
     import jax
 
-    from benchmarks.throughput import _machine
+    from jaxmobman.bench.throughput import _machine
 
     variants = MJX_VARIANTS if variants is None else variants
     substeps = 2

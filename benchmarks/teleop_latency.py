@@ -143,8 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.steps < 10 or args.seconds <= 0 or args.load < 0:
         parser.error("--steps >= 10, --seconds > 0, --load >= 0 expected")
-    from benchmarks.throughput import _machine
     from jaxmobman._util import write_json
+    from jaxmobman.bench.throughput import _machine
 
     record = {
         "benchmark": "teleop_latency",

@@ -26,6 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tiers", default="kinematic,mujoco,mjx", help="comma-separated; the first is the reference")
     parser.add_argument("--gains", default=None, help="gains.json (default: the default gains)")
+    parser.add_argument(
+        "--controller", default="paper", help="a name of jaxmobman.CONTROLLERS or module:attribute (default paper)"
+    )
     args = parser.parse_args(argv)
     tiers = tuple(t.strip() for t in args.tiers.split(",") if t.strip())
     known = ("kinematic", "mjx", "mujoco")
@@ -45,14 +48,19 @@ def main(argv: list[str] | None = None) -> int:
 
     from jaxmobman._util import atomic_write
     from jaxmobman.control import Gains
+    from jaxmobman.controllers import controller_record, load_controller
     from jaxmobman.plots import dynamics_gap_figure
     from jaxmobman.scenario import GeneratorConfig, random_scenarios
     from jaxmobman.sim_to_sim import compare_tiers, format_report
 
+    try:
+        controller = load_controller(args.controller)
+    except ValueError as exc:
+        parser.error(f"--controller: {exc}")
     gains = Gains() if args.gains is None else Gains.load(args.gains)
     scenarios = random_scenarios(jax.random.key(args.seed), args.n, GeneratorConfig(horizon=args.horizon))
-    report, arrays = compare_tiers(scenarios, tiers, reference=tiers[0], gains=gains)
-    report.update(seed=args.seed, gains=gains.to_dict())
+    report, arrays = compare_tiers(scenarios, tiers, reference=tiers[0], gains=gains, controller=controller)
+    report.update(seed=args.seed, gains=gains.to_dict(), controller=controller_record(controller))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "report.json", lambda f: f.write(json.dumps(report, indent=2).encode()))

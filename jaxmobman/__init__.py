@@ -4,17 +4,18 @@ redundancy-based controller of Padois, Fourquet & Chiron (IFAC SYROCO 2006).
 Data flow: robot + scenario -> controller -> plant -> rollout -> metrics -> loss -> optimizer.
 """
 
+from jaxmobman import constraints, controllers
 from jaxmobman.arbitration import ArbitrationState
+from jaxmobman.closed_loop import Trajectory, batch_rollout, map_chunks, rollout
 from jaxmobman.control import (
-    CONTROLLERS,
     FIXES,
     ControllerState,
     ControlOutput,
     Gains,
     PaperController,
     alpha_scale,
-    make_controller,
 )
+from jaxmobman.controllers import CONTROLLERS, Controller, PaperQP, WholeBodyQP, load_controller, make_controller
 from jaxmobman.kinematics import (
     end_effector,
     input_matrix,
@@ -27,7 +28,6 @@ from jaxmobman.kinematics import (
 from jaxmobman.plant import KinematicPlant, PlantOutput, PlantState
 from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.robot import Robot
-from jaxmobman.rollout import Trajectory, batch_rollout, map_chunks, rollout
 from jaxmobman.scenario import (
     GeneratorConfig,
     Scenario,
@@ -59,6 +59,7 @@ __all__ = [
     "FIXES",
     "ArbitrationState",
     "ControlOutput",
+    "Controller",
     "ControllerState",
     "Gains",
     "GeneratorConfig",
@@ -66,19 +67,24 @@ __all__ = [
     "MJXPlant",
     "MujocoPlant",
     "PaperController",
+    "PaperQP",
     "PlantOutput",
     "PlantState",
     "Robot",
     "Scenario",
     "ScenarioError",
     "Trajectory",
+    "WholeBodyQP",
     "__version__",
     "alpha_scale",
     "batch_rollout",
+    "constraints",
+    "controllers",
     "end_effector",
     "input_matrix",
     "jacobian",
     "jacobian_bar",
+    "load_controller",
     "load_scenarios",
     "make_controller",
     "manipulability",

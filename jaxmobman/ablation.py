@@ -18,6 +18,7 @@ default.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +39,11 @@ def ablation_variants(fixes: tuple[str, ...] = FIXES) -> dict[str, PaperControll
     variants["all fixes"] = PaperController()
     variants.update({f"all but {name}": PaperController(**{name: False}) for name in fixes})
     return variants
+
+
+def paper_forms() -> dict[str, PaperController]:
+    """The two forms the factorial and the hard fields compare by default."""
+    return {"2006 form": PaperController.original(), "all fixes": PaperController()}
 
 
 def _folder(label: str) -> str:
@@ -107,11 +113,13 @@ def run_factorial(
     aggressiveness: tuple[float, ...] = (0.2, 0.5, 0.8),
     gains: Gains | None = None,
     base: GeneratorConfig | None = None,
+    forms: dict | None = None,
 ) -> dict[str, list[dict]]:
-    """The obstacle density x aggressiveness factorial for the 2006 form and the default controller:
-    ``{"2006 form": rows, "all fixes": rows}`` (rows as :func:`~jaxmobman.sweep.factorial_sweep`)."""
+    """The obstacle density x aggressiveness factorial for each of ``forms`` (label -> controller;
+    default :func:`paper_forms`, the 2006 form and the default controller): ``{label: rows}``
+    (rows as :func:`~jaxmobman.sweep.factorial_sweep`)."""
     factors = {"obstacle_fill": list(fills), "aggressiveness": list(aggressiveness)}
-    forms = {"2006 form": PaperController.original(), "all fixes": PaperController()}
+    forms = paper_forms() if forms is None else forms
     result = {}
     for label, controller in forms.items():
         result[label] = factorial_sweep(
@@ -133,12 +141,21 @@ HARD_GENERATORS = {
 }
 
 
-def run_hard(out: str | Path, n: int = 1024, seed: int = 0, gains: Gains | None = None) -> dict[str, dict]:
-    """The 2006 form and the default on each of :data:`HARD_GENERATORS`:
-    ``{field: {"2006 form": summary, "all fixes": summary}}``."""
-    forms = {"2006 form": PaperController.original(), "all fixes": PaperController()}
+def run_hard(
+    out: str | Path,
+    n: int = 1024,
+    seed: int = 0,
+    gains: Gains | None = None,
+    forms: dict | None = None,
+    horizon: int | None = None,
+) -> dict[str, dict]:
+    """Each of ``forms`` (default :func:`paper_forms`) on each of :data:`HARD_GENERATORS` (with
+    ``horizon`` steps instead of theirs when given): ``{field: {label: summary}}``."""
+    forms = paper_forms() if forms is None else forms
     result = {}
     for name, generator in HARD_GENERATORS.items():
+        if horizon is not None:
+            generator = dataclasses.replace(generator, horizon=horizon)
         result[name] = {}
         for label, controller in forms.items():
             cell = Path(out) / _folder(f"{name} {label}")

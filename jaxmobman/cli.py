@@ -146,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--out", required=True, help="output folder")
     rp.add_argument("--gains", default=None, help="gains.json to use instead of the defaults")
+    _controller_flags(rp)
 
     tn = sub.add_parser(
         "tune",
@@ -177,10 +178,11 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--gains", default=None, help="gains.json to start from (default: the defaults)")
     tn.add_argument("--resume", action="store_true", help="continue an interrupted run from DIR/checkpoint.pkl")
     tn.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _controller_flags(tn)
 
     bn = sub.add_parser(
         "bench",
-        help="throughput of the batched rollout vs NumPy and a Python loop (benchmarks/throughput.py)",
+        help="throughput of the batched rollout vs NumPy and a Python loop (jaxmobman/bench/throughput.py)",
         description="Measure jaxmobman's batched rollout, the same controller in vectorised NumPy "
         "(scalar-unrolled and matrix forms) and a per-step Python loop side by side, and the peak "
         "memory of a large sweep; print the ratios and write a JSON record.",
@@ -215,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="another web origin (scheme://host[:port]) whose pages may drive the robot; repeatable. By default "
         "only the server's own page, reached through a loopback name or --host, may connect",
     )
+    _controller_flags(tp)
     return parser
 
 
@@ -282,12 +285,16 @@ def _tune(parser, args) -> int:
     except ValueError as exc:
         parser.error(str(exc).replace("TuneConfig.", "--").replace("_", "-"))
     out = _check_writable(parser, args.out)
+    problem = tuning.Problem(exact=_make_controller(parser, args))
     print(
-        f"jaxmobman tune: {config.method}, {config.iterations} iterations, minibatches of {config.batch_size} "
+        f"jaxmobman tune: {config.method}, controller {_controller_text(args)}, {config.iterations} iterations, "
+        f"minibatches of {config.batch_size} "
         f"from {config.n_train} training scenarios, {config.n_val} validation, {args.n_test} held-out -> {out}"
     )
     try:
-        history = tuning.tune(config, out, base=base, progress=not args.no_progress, resume=args.resume)
+        history = tuning.tune(
+            config, out, base=base, problem=problem, progress=not args.no_progress, resume=args.resume
+        )
     except ValueError as exc:
         parser.error(str(exc))
     best = history["best"]
@@ -295,7 +302,7 @@ def _tune(parser, args) -> int:
         f"best validation loss {best['val_loss']:.4g} at iteration {best['iteration']} "
         f"({history['rollouts']:,} training rollouts, {history['skipped_steps']} skipped steps)"
     )
-    results = tuning.held_out(config, out, base=base, n_test=args.n_test)
+    results = tuning.held_out(config, out, base=base, problem=problem, n_test=args.n_test)
     from jaxmobman.metrics import format_summary
 
     print("held-out, tuned gains:")
@@ -310,12 +317,8 @@ def _tune(parser, args) -> int:
 
 
 def _bench(parser, args) -> int:
-    script = Path(__file__).resolve().parent.parent / "benchmarks" / "throughput.py"
-    if not script.exists():
-        parser.error(f"bench: {script} not found; `jaxmobman bench` runs from a source checkout (pip install -e .)")
     _check_writable(parser, str(Path(args.out).parent))
-    sys.path.insert(0, str(script.parent.parent))
-    from benchmarks import throughput
+    from jaxmobman.bench import throughput
 
     argv = ["--out", args.out, "--n", str(args.n), "--horizon", str(args.horizon), "--repeats", str(args.repeats)]
     return throughput.main(argv + (["--quick"] if args.quick else []))
@@ -333,28 +336,47 @@ def _load_gains(parser, path):
 
 
 def _controller_flags(sub) -> None:
-    from jaxmobman.control import CONTROLLERS, FIXES
+    from jaxmobman.control import FIXES
+    from jaxmobman.controllers import CONTROLLERS
 
     sub.add_argument(
         "--controller",
         default="paper",
-        choices=CONTROLLERS,
-        help="paper: the paper's scheme with every fix (default); paper-2006: its 2006 form, every fix off",
+        metavar="NAME",
+        help=f"one of {', '.join(CONTROLLERS)} (default paper: the paper's scheme with every fix; paper-2006: "
+        "every fix off; qp: the whole-body QP; paper-qp: the paper's command certified by the QP), or your own "
+        "as module:attribute or file.py:attribute",
     )
     sub.add_argument(
-        "--enable", action="append", default=[], choices=FIXES, metavar="FIX", help=f"turn a fix on: {', '.join(FIXES)}"
+        "--enable",
+        action="append",
+        default=[],
+        choices=FIXES,
+        metavar="FIX",
+        help=f"turn a fix of the paper's controller on (paper, paper-2006, paper-qp): {', '.join(FIXES)}",
     )
     sub.add_argument("--disable", action="append", default=[], choices=FIXES, metavar="FIX", help="turn a fix off")
 
 
 def _make_controller(parser, args):
-    from jaxmobman.control import make_controller
+    from jaxmobman.controllers import load_controller, make_controller
 
     both = sorted(set(args.enable) & set(args.disable))
     if both:
         parser.error(f"--enable and --disable both name {both}")
     options = {**dict.fromkeys(args.enable, True), **dict.fromkeys(args.disable, False)}
-    return make_controller(args.controller, **options)
+    try:
+        if options and args.controller == "paper-qp":
+            return make_controller("paper-qp", paper=make_controller("paper", **options))
+        if options and args.controller not in ("paper", "paper-2006"):
+            parser.error(f"--enable/--disable: the fixes belong to the paper's controller, not {args.controller!r}")
+        return load_controller(args.controller, **options)
+    except ValueError as exc:
+        parser.error(f"--controller: {exc}")
+
+
+def _controller_text(args) -> str:
+    return args.controller + "".join(f" +{f}" for f in args.enable) + "".join(f" -{f}" for f in args.disable)
 
 
 def _sweep(parser, args) -> int:
@@ -399,9 +421,7 @@ def _sweep(parser, args) -> int:
     )
     print(
         f"jaxmobman sweep: {n} scenarios x {scenarios.horizon if scenarios else generator.horizon} steps, "
-        f"tier {args.tier}, controller {args.controller}"
-        + "".join(f" +{f}" for f in args.enable)
-        + "".join(f" -{f}" for f in args.disable)
+        f"tier {args.tier}, controller {_controller_text(args)}"
         + f", seed {args.seed}, chunks of {args.chunk_size} -> {out}"
     )
     try:
@@ -470,6 +490,7 @@ def _teleop(parser, args) -> int:
         record_dir=args.record_dir,
         max_sessions=args.max_sessions,
         origin_policy=policy,
+        controller=_make_controller(parser, args),
     )
     try:
         serve(server, args.host, args.port)
@@ -483,7 +504,7 @@ def _reproduce(parser, args) -> int:
     gains = _load_gains(parser, args.gains)
     from jaxmobman.reproduce import reproduce
 
-    report = reproduce(out, gains)
+    report = reproduce(out, gains, controller=_make_controller(parser, args))
     print(json.dumps(report, indent=2))
     return 0
 

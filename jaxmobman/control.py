@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmobman import arbitration, setpoint
+from jaxmobman import arbitration, constraints, setpoint
 from jaxmobman._util import (
     as_float_array,
     check_positive,
@@ -41,6 +41,7 @@ from jaxmobman._util import (
     safe_div,
     safe_norm,
 )
+from jaxmobman.constraints import DEFAULT_CONSTRAINTS, Context, ManipulabilityConstraint
 from jaxmobman.kinematics import (
     ArmTerms,
     arm_terms,
@@ -49,6 +50,7 @@ from jaxmobman.kinematics import (
     input_matrix,
     jacobian_bar,
     jbar_columns,
+    manipulability,
     weighted_pinv,
     weighted_pinv_rows,
 )
@@ -57,10 +59,8 @@ from jaxmobman.potentials import (
     N_CONSTRAINTS,
     OBSTACLE,
     PotentialParams,
+    arm_manipulability,
     choose_tangent_sign,
-    indicators,
-    joint_limit_margin,
-    manipulability_indicator,
     obstacle_barrier,
     obstacle_geometry,
     potential_terms,
@@ -96,6 +96,7 @@ _GAIN_SHAPES: dict[str, tuple[int, ...]] = {
     "obstacle_stop": (),
     "joint_stop": (),
     "tangent_eps": (),
+    "qp_task_weight": (),
 }
 
 
@@ -138,6 +139,9 @@ class Gains:
         removed by the directional slowing (``< joint_margin_on``).
       tangent_eps: () scale of |g| below which the regularised tangential component stops
         removing its first-order effect on P (keeps it continuous and bounded as g -> 0).
+      qp_task_weight: () [1/(m/s)² per unit of the Mx-weighted input norm] weight of the task
+        slack in the whole-body QP controllers (:mod:`jaxmobman.controllers.qp`): the larger, the
+        closer J̄u follows the operational reference. The paper's controller does not read it.
 
     Raises:
       ValueError: naming the field, the value and what was expected.
@@ -169,6 +173,7 @@ class Gains:
     obstacle_stop: jax.Array = 0.05
     joint_stop: jax.Array = 0.05
     tangent_eps: jax.Array = 0.1
+    qp_task_weight: jax.Array = 1e4
 
     def __post_init__(self):
         for name, shape in _GAIN_SHAPES.items():
@@ -239,12 +244,6 @@ class Gains:
         """The potentials' shape parameters, with the controller's two static switches."""
         return PotentialParams(self.obstacle_influence, self.joint_influence, joint_barrier, arm_manipulability)
 
-    def thresholds(self) -> tuple[jax.Array, jax.Array]:
-        """Activation and deactivation thresholds (C,) in the order of the constraints."""
-        on = jnp.stack([self.obstacle_on, self.joint_margin_on, self.joint_margin_on, self.manipulability_on])
-        off = jnp.stack([self.obstacle_off, self.joint_margin_off, self.joint_margin_off, self.manipulability_off])
-        return on, off
-
 
 class ControllerState(NamedTuple):
     """Controller memory between control periods."""
@@ -272,10 +271,31 @@ class ControlOutput(NamedTuple):
     potential: jax.Array  # () blended potential P(t)
     potentials: jax.Array  # (C,) every potential P_i(q)
     indicators: jax.Array  # (C,) every indicator
+    clearance: jax.Array  # () [m] smallest platform clearance to an obstacle
     xi: jax.Array  # (2,) end-effector position [m]
     xi_ref: jax.Array  # (2,) filtered position set-point xi*_f [m]
     xi_dot_f: jax.Array  # (2,) filtered velocity set-point [m/s]
     k_f: jax.Array  # () filter gain K_f
+    infeasible: jax.Array  # () bool, the constraints could not all be met (QP: a damper beyond the rated accelerations)
+
+
+class LawTerms(NamedTuple):
+    """What a control step computed before the alpha scaling and the control law (the input of
+    :meth:`PaperController._finish`, shared by the fast and the reference forms)."""
+
+    filter: setpoint.FilterState  # the set-point filter after this step
+    arbitration: arbitration.ArbitrationState  # the arbitration after this step
+    weights: jax.Array  # (C,) blend weights of the potentials
+    tangent_sign: jax.Array  # (K,) side chosen to go round each obstacle
+    u_p: jax.Array  # (4,) operational term
+    u_red: jax.Array  # (4,) redundancy term before alpha scaling
+    k_f: jax.Array  # () filter gain
+    potentials: jax.Array  # (C,) every potential
+    potential: jax.Array  # () blended potential
+    indicators: jax.Array  # (C,) every indicator
+    clearance: jax.Array  # () [m] smallest platform clearance
+    xi: jax.Array  # (2,) end-effector position
+    bounds: tuple[jax.Array, jax.Array]  # damped rated speeds (lower, upper), each (4,)
 
 
 #: alpha_scale when no input bounds the redundancy term (u_red = 0).
@@ -514,6 +534,26 @@ class PaperController:
             step is evaluated once: XLA on CPU otherwise recomputes them inside every fused
             loop that reads them (several times per step).
 
+        :meth:`law_terms` computes the paper's terms, :meth:`_finish` the alpha scaling and the
+        control law.
+        """
+        law = self.law_terms(robot, gains, state, q, xi_dot_cmd, obstacles, mask, dt, arm)
+        return self._finish(robot, gains, state, law, dt)
+
+    def law_terms(
+        self,
+        robot: Robot,
+        gains: Gains,
+        state: ControllerState,
+        q: jax.Array,
+        xi_dot_cmd: jax.Array,
+        obstacles: jax.Array,
+        mask: jax.Array,
+        dt: float,
+        arm: ArmTerms | None = None,
+    ) -> LawTerms:
+        """Everything one control period computes before the alpha scaling (see :meth:`step`).
+
         This is the fast form: every small vector and matrix (J̄, J̄*, I - J̄*J̄, ∇P S) is written
         out as its scalar entries, and ∇P is derived by hand
         (:func:`~jaxmobman.potentials.potential_terms`), so ``vmap`` over scenarios gives
@@ -531,9 +571,11 @@ class PaperController:
 
         params = self._potential_params(gains)
         terms = potential_terms(robot, q, arm, obstacles, mask, params)
-        margin = joint_limit_margin(robot, q)
-        w_ind = manipulability_indicator(terms.manipulability, terms.arm_manipulability, params)
-        ind = jnp.stack([jnp.min(terms.clearance), margin[0], margin[1], w_ind])
+        n_dot_h = terms.normal_x * arm.c + terms.normal_y * arm.s  # (K,)
+        ctx = Context(
+            robot, gains, q, terms.clearance, n_dot_h, terms.manipulability, terms.arm_manipulability, obstacles, mask
+        )
+        ind = constraints.indicators(self.constraints, ctx)
         arb, weights = self._arbitrate(gains, state, ind, dt)
         w_obs, w_j1, w_j2, w_m = (weights[i] for i in range(N_CONSTRAINTS))
         p_all = terms.values
@@ -541,8 +583,7 @@ class PaperController:
         safety = potential - w_m * p_all[MANIPULABILITY]
 
         # Set-point filter (eqs. 4-5); the speed cap needs J̄* d along the operator's direction.
-        n_dot_h = terms.normal_x * arm.c + terms.normal_y * arm.s  # (K,)
-        bounds = self.input_bounds(robot, gains, q, terms.clearance, n_dot_h)
+        bounds = self.input_bounds(ctx)
         cmd = self.slow_towards_constraints(robot, gains, xi_dot_cmd, rows, bounds)
         raw_speed = safe_norm(cmd)
         d = safe_div(cmd, raw_speed)
@@ -580,9 +621,22 @@ class PaperController:
         )
         u_red = jnp.stack([sum(null[i][j] * u0[j] for j in range(4)) for i in range(4)])
 
-        return self._finish(
-            robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi, dt, bounds
+        law = LawTerms(
+            filter=filt,
+            arbitration=arb,
+            weights=weights,
+            tangent_sign=sign,
+            u_p=u_p,
+            u_red=u_red,
+            k_f=k_f,
+            potentials=p_all,
+            potential=potential,
+            indicators=ind,
+            clearance=jnp.min(terms.clearance),
+            xi=xi,
+            bounds=bounds,
         )
+        return law
 
     # Pieces shared by the fast and the reference forms ------------------------------------------
 
@@ -592,49 +646,29 @@ class PaperController:
     def _tangent_eps(self, gains: Gains) -> jax.Array | float:
         return gains.tangent_eps if self.regularised_tangent else 0.0
 
-    def input_bounds(
-        self,
-        robot: Robot,
-        gains: Gains,
-        q: jax.Array,
-        clearance: jax.Array,
-        n_dot_h: jax.Array,
-    ) -> tuple[jax.Array, jax.Array]:
+    @property
+    def constraints(self) -> tuple:
+        """The four constraints in the paper's order (:data:`jaxmobman.potentials.CONSTRAINTS`), the
+        manipulability indicator as ``arm_manipulability`` selects."""
+        return (*DEFAULT_CONSTRAINTS[:3], ManipulabilityConstraint(arm=self.arm_manipulability))
+
+    def input_bounds(self, ctx: Context) -> tuple[jax.Array, jax.Array]:
         r"""The rated speeds damped by the safety constraints: ``(u_lower, u_upper)``, each (4,).
 
-        ``clearance`` (K,) and ``n_dot_h`` (K,) are each obstacle's clearance and :math:`n_k\cdot h`
-        (unit vector from the obstacle to O_p, dotted with the heading). With :math:`\rho(m)` the
-        ramp from 1 at the activation threshold to 0 at the stop margin
-        (:func:`~jaxmobman.setpoint.approach_ramp`):
+        The intersection of the constraints' velocity dampers
+        (:meth:`~jaxmobman.constraints.ObstacleConstraint.damper`,
+        :meth:`~jaxmobman.constraints.JointLimitConstraint.damper`): each input that approaches a
+        safety constraint has its rated speed in that direction fall linearly from the activation
+        threshold to 0 at ``obstacle_stop`` / ``joint_stop``.
 
-        - an arm joint may move towards its lower limit at :math:`u_{max,j}\,\rho(q_j - q_j^{lo})`
-          at most, and towards its upper limit likewise;
-        - the platform closes obstacle k's clearance at :math:`-(n_k\cdot h)\,v`, so
-          :math:`v \le u_{max,v}\,\rho(c_k)/|n_k\cdot h|` for each obstacle ahead
-          (:math:`n_k\cdot h < 0`) and :math:`v \ge -u_{max,v}\,\rho(c_k)/|n_k\cdot h|` behind;
-          the platform's rotation moves no clearance (O_p is the disc's centre).
-
-        These are velocity dampers, as in whole-body QP controllers, given to the paper's two
+        These are the velocity dampers of whole-body QP controllers, given to the paper's two
         mechanisms: the set-point filter (``directional_slowing``) and the :math:`\alpha` scaling
         (``damped_alpha``). With neither on they are never computed; the result is then
         :math:`\pm u_{max}`.
         """
-        u_max = robot.u_max
         if not (self.directional_slowing or self.damped_alpha):
-            return -u_max, u_max
-        ramp = setpoint.approach_ramp(clearance, gains.obstacle_stop, gains.obstacle_on)  # (K,)
-        reach = u_max[2] * ramp  # (K,) largest approach speed of each obstacle
-        along = jnp.abs(n_dot_h)
-        room = jnp.where(along * u_max[2] > reach, safe_div(reach, along), u_max[2])  # (K,)
-        v_hi = jnp.min(jnp.where(n_dot_h < 0.0, room, u_max[2]))
-        v_lo = -jnp.min(jnp.where(n_dot_h > 0.0, room, u_max[2]))
-        lo, hi = [], []
-        for j in range(2):
-            margin_lo = q[j] - robot.joint_limits[j, 0]
-            margin_hi = robot.joint_limits[j, 1] - q[j]
-            lo.append(-u_max[j] * setpoint.approach_ramp(margin_lo, gains.joint_stop, gains.joint_margin_on))
-            hi.append(u_max[j] * setpoint.approach_ramp(margin_hi, gains.joint_stop, gains.joint_margin_on))
-        return jnp.stack([lo[0], lo[1], v_lo, -u_max[3]]), jnp.stack([hi[0], hi[1], v_hi, u_max[3]])
+            return -ctx.robot.u_max, ctx.robot.u_max
+        return tuple(constraints.input_bounds(self.constraints, ctx))
 
     def slow_towards_constraints(
         self, robot: Robot, gains: Gains, cmd: jax.Array, rows, bounds, scale: bool = True
@@ -669,7 +703,7 @@ class PaperController:
         return jnp.stack(out)
 
     def _arbitrate(self, gains: Gains, state: ControllerState, ind: jax.Array, dt: float):
-        on, off = gains.thresholds()
+        on, off = constraints.thresholds(self.constraints, gains)
         arb = arbitration.step(
             state.arbitration, ind, on, off, dt, gains.transition_time, self.priority, self.switch_temperature
         )
@@ -699,12 +733,11 @@ class PaperController:
             filt = setpoint.FilterState(xi_dot_f=xi_dot_f, xi_ref=state.filter.xi_ref + dt * xi_dot_f)
         return filt, k_f
 
-    def _finish(
-        self, robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi, dt, bounds
-    ):
+    def _finish(self, robot: Robot, gains: Gains, state: ControllerState, law: LawTerms, dt: float):
         """alpha scaling, the control law u = u_p + alpha u_red, the last guard, and the outputs."""
+        u_p, u_red = law.u_p, law.u_red
         if self.damped_alpha:
-            a_scale = alpha_scale(u_p, u_red, bounds[1], bounds[0])
+            a_scale = alpha_scale(u_p, u_red, law.bounds[1], law.bounds[0])
         else:
             a_scale = alpha_scale(u_p, u_red, robot.u_max)
         alpha = jnp.minimum(a_scale, gains.alpha_max)
@@ -720,7 +753,9 @@ class PaperController:
         if self.acceleration_guard:
             # Between two commands within the rated speeds, so the result is too (a box is convex).
             u_sent = state.u_prev + change / jnp.maximum(accel_ratio, 1.0)
-        new_state = ControllerState(filter=filt, arbitration=arb, alpha=alpha, tangent_sign=sign, u_prev=u_sent)
+        new_state = ControllerState(
+            filter=law.filter, arbitration=law.arbitration, alpha=alpha, tangent_sign=law.tangent_sign, u_prev=u_sent
+        )
         out = ControlOutput(
             u=u_sent,
             u_p=u_p,
@@ -729,40 +764,20 @@ class PaperController:
             alpha_scale=a_scale,
             u_ratio_raw=ratio,
             accel_ratio_raw=accel_ratio,
-            active=arb.active,
-            beta=arb.beta,
-            weights=weights,
-            potential=potential,
-            potentials=p_all,
-            indicators=ind,
-            xi=xi,
+            active=law.arbitration.active,
+            beta=law.arbitration.beta,
+            weights=law.weights,
+            potential=law.potential,
+            potentials=law.potentials,
+            indicators=law.indicators,
+            clearance=law.clearance,
+            xi=law.xi,
             xi_ref=state.filter.xi_ref,
-            xi_dot_f=filt.xi_dot_f,
-            k_f=k_f,
+            xi_dot_f=law.filter.xi_dot_f,
+            k_f=law.k_f,
+            infeasible=jnp.zeros((), bool),
         )
         return new_state, out
-
-
-#: Controller names :func:`make_controller` knows: the paper's scheme with every fix, and its 2006 form.
-CONTROLLERS = ("paper", "paper-2006")
-
-
-def make_controller(name: str = "paper", **options) -> PaperController:
-    """A controller by name (:data:`CONTROLLERS`), with ``options`` setting its fields
-    (``make_controller("paper-2006", soft_start=True)``, say).
-
-    Raises:
-      ValueError: for an unknown name or option, naming what is known.
-    """
-    known = {f.name for f in dataclasses.fields(PaperController)}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise ValueError(f"make_controller({name!r}): unknown options {unknown}; expected some of {sorted(known)}")
-    if name == "paper":
-        return PaperController(**options)
-    if name == "paper-2006":
-        return PaperController.original(**options)
-    raise ValueError(f"controller {name!r}: expected one of {CONTROLLERS}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -775,7 +790,7 @@ class ReferenceController(PaperController):
     accepts a full (4, 4) ``Mx`` through :func:`~jaxmobman.kinematics.weighted_pinv`.
     """
 
-    def step(
+    def law_terms(
         self,
         robot: Robot,
         gains: Gains,
@@ -786,8 +801,8 @@ class ReferenceController(PaperController):
         mask: jax.Array,
         dt: float,
         arm: ArmTerms | None = None,
-    ) -> tuple[ControllerState, ControlOutput]:
-        """One control period (same arguments and results as :meth:`PaperController.step`)."""
+    ) -> LawTerms:
+        """The terms of one control period (as :meth:`PaperController.law_terms`), with matrices."""
         del arm  # recomputed from q by the matrix functions
         xi = end_effector(robot, q)
         jbar = jacobian_bar(robot, q)  # (2, 4)
@@ -798,7 +813,19 @@ class ReferenceController(PaperController):
         # Arbitration on the indicators, then the beta^3 blend of the potentials.
         pparams = self._potential_params(gains)
         geom = obstacle_geometry(robot, q, obstacles, mask)
-        ind = indicators(robot, q, geom.clearance, pparams)  # (C,)
+        heading = s_mat[2:4, 2]
+        ctx = Context(
+            robot,
+            gains,
+            q,
+            geom.clearance,
+            geom.normal @ heading,
+            manipulability(robot, q),
+            arm_manipulability(robot, q),
+            obstacles,
+            mask,
+        )
+        ind = constraints.indicators(self.constraints, ctx)  # (C,)
         arb, weights = self._arbitrate(gains, state, ind, dt)
 
         def blended(qq):
@@ -809,9 +836,8 @@ class ReferenceController(PaperController):
         safety = weights @ p_all - weights[MANIPULABILITY] * p_all[MANIPULABILITY]
 
         # Set-point filter (eqs. 4-5) with K_f from the speed cap, alpha and the safety potential.
-        heading = s_mat[2:4, 2]
         rows = tuple((jstar[i, 0], jstar[i, 1]) for i in range(4))
-        bounds = self.input_bounds(robot, gains, q, geom.clearance, geom.normal @ heading)
+        bounds = self.input_bounds(ctx)
         cmd = self.slow_towards_constraints(robot, gains, xi_dot_cmd, rows, bounds)
         raw_speed = safe_norm(cmd)
         direction = safe_div(cmd, raw_speed)
@@ -837,6 +863,19 @@ class ReferenceController(PaperController):
         )
         u_red = null @ u0
 
-        return self._finish(
-            robot, gains, state, filt, arb, weights, sign, u_p, u_red, k_f, p_all, potential, ind, xi, dt, bounds
+        law = LawTerms(
+            filter=filt,
+            arbitration=arb,
+            weights=weights,
+            tangent_sign=sign,
+            u_p=u_p,
+            u_red=u_red,
+            k_f=k_f,
+            potentials=p_all,
+            potential=potential,
+            indicators=ind,
+            clearance=jnp.min(geom.clearance),
+            xi=xi,
+            bounds=bounds,
         )
+        return law

@@ -24,9 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmobman._util import ordered_mean, ordered_sum
-from jaxmobman.potentials import CONSTRAINTS, N_CONSTRAINTS
+from jaxmobman.closed_loop import Trajectory
+from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.robot import Robot
-from jaxmobman.rollout import Trajectory
 
 #: Largest tolerated end-effector tracking error [m] for a scenario to succeed.
 TRACKING_TOLERANCE = 0.05
@@ -52,6 +52,7 @@ class Metrics(NamedTuple):
     accel_violation_fraction: jax.Array  # share of steps whose command change broke a rated acceleration
     max_applied_accel_ratio: jax.Array  # the same ratio for the inputs the plant realised, from rest
     torque_saturation_fraction: jax.Array  # share of steps where an actuator hit its torque limit
+    infeasible_fraction: jax.Array  # share of steps the controller could not meet all its constraints
     tracking_rmse: jax.Array  # [m] RMS of |xi*_f - xi|
     tracking_max: jax.Array  # [m] max of |xi*_f - xi|
     tracking_failure: jax.Array  # bool, tracking_max >= TRACKING_TOLERANCE
@@ -82,7 +83,8 @@ def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
     jl = excess > 0.0
     act = u_ratio > 1.0 + LIMIT_SLACK
     track_fail = tracking_max >= TRACKING_TOLERANCE
-    active_fraction = jnp.mean(jax.nn.one_hot(traj.active, N_CONSTRAINTS, dtype=clearance.dtype), axis=0)
+    n_constraints = traj.indicators.shape[-1]
+    active_fraction = jnp.mean(jax.nn.one_hot(traj.active, n_constraints, dtype=clearance.dtype), axis=0)
     return Metrics(
         success=~(collision | jl | act | track_fail),
         collision=collision,
@@ -99,6 +101,7 @@ def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
         accel_violation_fraction=jnp.mean(jnp.max(accel, axis=-1) > 1.0 + LIMIT_SLACK),
         max_applied_accel_ratio=jnp.max(applied),
         torque_saturation_fraction=jnp.mean(traj.saturated),
+        infeasible_fraction=jnp.mean(traj.infeasible),
         tracking_rmse=jnp.sqrt(ordered_mean(err**2)),
         tracking_max=tracking_max,
         tracking_failure=track_fail,
@@ -130,8 +133,11 @@ RATES = {
 }
 
 
-def summarize(metrics: Metrics | dict) -> dict:
+def summarize(metrics: Metrics | dict, constraint_names: tuple[str, ...] = CONSTRAINTS) -> dict:
     """Batch summary of per-scenario metrics (NumPy arrays with a leading N axis).
+
+    ``constraint_names`` names the columns of ``active_fraction`` (the controller's constraints,
+    :func:`jaxmobman.controllers.constraint_names`).
 
     Every rate comes with its 95 % Wilson interval (``<name>_rate``, ``<name>_ci95``).
     """
@@ -150,6 +156,7 @@ def summarize(metrics: Metrics | dict) -> dict:
     out["accel_violation_fraction_mean"] = float(np.mean(m["accel_violation_fraction"]))
     out["max_applied_accel_ratio_p95"] = float(np.percentile(m["max_applied_accel_ratio"], 95))
     out["torque_saturation_fraction_mean"] = float(np.mean(m["torque_saturation_fraction"]))
+    out["infeasible_fraction_mean"] = float(np.mean(m["infeasible_fraction"]))
     out["tracking_rmse_mean"] = float(np.mean(m["tracking_rmse"]))
     out["tracking_rmse_p95"] = float(np.percentile(m["tracking_rmse"], 95))
     out["tracking_max_p95"] = float(np.percentile(m["tracking_max"], 95))
@@ -158,7 +165,9 @@ def summarize(metrics: Metrics | dict) -> dict:
     out["alpha_mean"] = float(np.mean(m["alpha_mean"]))
     out["speed_ratio_mean"] = float(np.mean(m["speed_ratio"]))
     frac = np.mean(m["active_fraction"], axis=0)
-    out["active_fraction"] = {name: float(f) for name, f in zip(CONSTRAINTS, frac)}
+    if len(constraint_names) != frac.shape[0]:
+        raise ValueError(f"summarize: {frac.shape[0]} constraints in the metrics, {len(constraint_names)} names given")
+    out["active_fraction"] = {name: float(f) for name, f in zip(constraint_names, frac)}
     out["tracking_tolerance_m"] = TRACKING_TOLERANCE
     return out
 

@@ -2,7 +2,7 @@ r"""The dynamics tier: the robot as a physical model, stepped by MJX or by C MuJ
 
 One MJCF, generated from :class:`~jaxmobman.robot.Robot` (:func:`robot_mjcf`), serves both engines,
 and both plants have the kinematic plant's ``init(robot, q0)`` / ``step(robot, state, u, dt)``
-signature, so :func:`jaxmobman.rollout.rollout`, the sweeps and the metrics run on them unchanged:
+signature, so :func:`jaxmobman.closed_loop.rollout`, the sweeps and the metrics run on them unchanged:
 
 - :class:`MJXPlant` steps the model with ``mujoco.mjx`` inside the rollout's ``lax.scan`` (physics
   substeps in an inner scan): jittable, vmappable and differentiable end to end.

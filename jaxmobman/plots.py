@@ -1,5 +1,5 @@
 """Paper-style figures (matplotlib, headless-safe): the speed set-point figure (paper Fig. 4) and
-the planar view of the mission (paper Fig. 5), from a :class:`~jaxmobman.rollout.Trajectory`."""
+the planar view of the mission (paper Fig. 5), from a :class:`~jaxmobman.closed_loop.Trajectory`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt  # no backend forced: Agg on a headless machine, inline in notebooks
 import numpy as np
 
-from jaxmobman.potentials import CONSTRAINTS, OBSTACLE
+from jaxmobman.potentials import CONSTRAINTS
 
 _COLOURS = {
     "obstacle": "tab:green",
@@ -32,9 +32,10 @@ def active_spans(active: np.ndarray, index: int) -> list[tuple[int, int]]:
     return list(zip(edges[0::2].tolist(), edges[1::2].tolist()))
 
 
-def speed_setpoint_figure(traj, dt: float, path: str | Path | None = None):
-    """Paper Fig. 4: commanded vs filtered operational speed norm, obstacle-avoidance spans shaded,
-    and the components of :math:`e_f = \\dot\\xi^* - \\dot\\xi^*_f`."""
+def speed_setpoint_figure(traj, dt: float, path: str | Path | None = None, constraint_names=CONSTRAINTS):
+    r"""Paper Fig. 4: commanded vs filtered operational speed norm, obstacle-avoidance spans shaded,
+    and the components of :math:`e_f = \dot\xi^* - \dot\xi^*_f` (``constraint_names``: the
+    controller's constraints, which name the values of ``traj.active``)."""
     t = np.arange(np.asarray(traj.active).shape[0]) * dt
     raw = np.linalg.norm(np.asarray(traj.xi_dot_raw), axis=1)
     filt = np.linalg.norm(np.asarray(traj.xi_dot_f), axis=1)
@@ -42,7 +43,7 @@ def speed_setpoint_figure(traj, dt: float, path: str | Path | None = None):
     fig, (ax1, ax2, ax3) = plt.subplots(
         3, 1, figsize=(10, 7.5), sharex=True, gridspec_kw={"height_ratios": [3, 2, 1.2]}
     )
-    spans = active_spans(np.asarray(traj.active), OBSTACLE)
+    spans = active_spans(np.asarray(traj.active), _index(constraint_names, "obstacle"))
     for ax in (ax1, ax2):
         for k, (a, b) in enumerate(spans):
             ax.axvspan(
@@ -135,21 +136,27 @@ def planar_view_figure(
     return fig
 
 
-def constraint_timeline_figure(traj, dt: float, path: str | Path | None = None):
+def constraint_timeline_figure(traj, dt: float, path: str | Path | None = None, constraint_names=CONSTRAINTS):
     """Which constraint is active over time, with the transition progress beta."""
     active = np.asarray(traj.active)
     t = np.arange(active.shape[0]) * dt
     fig, ax = plt.subplots(figsize=(10, 2.8))
-    for i, name in enumerate(CONSTRAINTS):
+    for i, name in enumerate(constraint_names):
+        colour = _COLOURS.get(name, f"C{i}")
         for a, b in active_spans(active, i):
-            ax.axvspan(a * dt, b * dt, color=_COLOURS[name], alpha=0.6, lw=0)
-        ax.plot([], [], color=_COLOURS[name], lw=6, label=name)
+            ax.axvspan(a * dt, b * dt, color=colour, alpha=0.6, lw=0)
+        ax.plot([], [], color=colour, lw=6, label=name)
     ax.plot(t, np.asarray(traj.beta), color="k", lw=1.0, label=r"$\beta$")
     ax.set_xlabel("time [s]")
     ax.set_ylim(0, 1.05)
     ax.legend(loc="lower right", fontsize=7, ncol=5)
     fig.tight_layout()
     return _finish(fig, path)
+
+
+def _index(names, name: str) -> int:
+    """Position of constraint ``name`` in ``names`` (-1, matching no step, when absent)."""
+    return list(names).index(name) if name in names else -1
 
 
 def _finish(fig, path):
@@ -246,7 +253,7 @@ def ablation_figure(
     return _finish(fig, path)
 
 
-def metric_distributions_figure(metrics: dict, path: str | Path | None = None):
+def metric_distributions_figure(metrics: dict, path: str | Path | None = None, constraint_names=CONSTRAINTS):
     """Histograms of minimum clearance and mean alpha, and the share of time each constraint is
     active, over the scenarios of a sweep (``metrics`` as returned by ``load_sweep``)."""
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(13, 3.6))
@@ -259,7 +266,9 @@ def metric_distributions_figure(metrics: dict, path: str | Path | None = None):
     ax2.set_xlabel("mean alpha over the run")
     frac = np.asarray(metrics["active_fraction"])
     ax3.boxplot([frac[:, i] for i in range(frac.shape[1])], showfliers=False)
-    ax3.set_xticks(range(1, frac.shape[1] + 1), [c.replace("joint_limit_", "jl ") for c in CONSTRAINTS], fontsize=8)
+    ax3.set_xticks(
+        range(1, frac.shape[1] + 1), [c.replace("joint_limit_", "jl ") for c in constraint_names], fontsize=8
+    )
     ax3.set_ylabel("fraction of time active")
     for ax in (ax1, ax2, ax3):
         ax.grid(alpha=0.3)

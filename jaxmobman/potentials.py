@@ -71,7 +71,7 @@ def obstacle_barrier(clearance: jax.Array, influence: jax.Array) -> jax.Array:
 
 
 def obstacle_potential(robot: Robot, q: jax.Array, obstacles: jax.Array, mask: jax.Array, influence):
-    """Low-obstacle potential :math:`P_{obs}(q) = \\sum_k \\varphi(c_k)` of the platform."""
+    r"""Low-obstacle potential :math:`P_{obs}(q) = \sum_k \varphi(c_k)` of the platform."""
     geom = obstacle_geometry(robot, q, obstacles, mask)
     return jnp.sum(obstacle_barrier(geom.clearance, influence))
 

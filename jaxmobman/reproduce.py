@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 
 from jaxmobman._util import atomic_write
+from jaxmobman.closed_loop import rollout
 from jaxmobman.control import Gains, PaperController
+from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.metrics import scenario_metrics
 from jaxmobman.plant import KinematicPlant
-from jaxmobman.potentials import CONSTRAINTS, OBSTACLE
 from jaxmobman.robot import Robot
-from jaxmobman.rollout import rollout
 from jaxmobman.scenario import paper_scenario
 
 
@@ -26,18 +26,19 @@ def count_cusps(v: np.ndarray, threshold: float = 0.01) -> int:
     return int(np.sum(np.diff(np.sign(moving)) != 0))
 
 
-def reproduce(out: str | Path, gains: Gains | None = None) -> dict:
-    """Run the scripted mission with the default controller, and again with its 2006 form (every fix
-    off, in ``out/2006``); write the figures, the trajectories and ``report.json`` to ``out``."""
+def reproduce(out: str | Path, gains: Gains | None = None, controller=None) -> dict:
+    """Run the scripted mission with ``controller`` (default ``PaperController()``), and again with
+    the paper's 2006 form (every fix off, in ``out/2006``); write the figures, the trajectories and
+    ``report.json`` to ``out``."""
     out = Path(out)
     gains = Gains() if gains is None else gains
-    report = mission(out, PaperController(), gains)
+    report = mission(out, PaperController() if controller is None else controller, gains)
     report["2006_form"] = mission(out / "2006", PaperController.original(), gains)
     atomic_write(out / "report.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
     return report
 
 
-def mission(out: Path, controller: PaperController, gains: Gains) -> dict:
+def mission(out: Path, controller, gains: Gains) -> dict:
     """One run of the scripted mission under ``controller``: figures, ``trajectory.npz`` and
     ``report.json`` in ``out``; returns the report."""
     from jaxmobman import plots
@@ -56,18 +57,22 @@ def mission(out: Path, controller: PaperController, gains: Gains) -> dict:
         joystick=np.asarray(scenario.joystick),
     )
     atomic_write(out / "trajectory.npz", lambda f: np.savez(f, **arrays))
-    plots.speed_setpoint_figure(traj, scenario.dt, out / "speed_setpoint.png")
+    names = constraint_names(controller)
+    plots.speed_setpoint_figure(traj, scenario.dt, out / "speed_setpoint.png", names)
     plots.planar_view_figure(
         traj, scenario.obstacles, scenario.obstacle_mask, robot=robot, path=out / "planar_view.png"
     )
-    plots.constraint_timeline_figure(traj, scenario.dt, out / "constraints.png")
+    plots.constraint_timeline_figure(traj, scenario.dt, out / "constraints.png", names)
 
-    spans = plots.active_spans(traj.active, OBSTACLE)
+    spans = plots.active_spans(traj.active, plots._index(names, "obstacle"))
     raw = np.linalg.norm(traj.xi_dot_raw, axis=1)
     filt = np.linalg.norm(traj.xi_dot_f, axis=1)
     drops = [float(np.mean(raw[a:b] - filt[a:b])) for a, b in spans]
     report = {
-        "controller": {"fixes": controller.fixes()},
+        "controller": {
+            **controller_record(controller),
+            **({"fixes": controller.fixes()} if isinstance(controller, PaperController) else {}),
+        },
         "duration_s": traj.active.shape[0] * scenario.dt,
         "obstacles": int(np.sum(np.asarray(scenario.obstacle_mask))),
         "obstacle_avoidance_spans": len(spans),
@@ -83,7 +88,7 @@ def mission(out: Path, controller: PaperController, gains: Gains) -> dict:
         "accel_guard_fraction": float(metrics["accel_guard_fraction"]),
         "tracking_max_m": float(metrics["tracking_max"]),
         "speed_ratio": float(metrics["speed_ratio"]),
-        "active_fraction": dict(zip(CONSTRAINTS, (float(x) for x in metrics["active_fraction"]))),
+        "active_fraction": dict(zip(names, (float(x) for x in metrics["active_fraction"]))),
         "success": bool(metrics["success"]),
         "files": ["speed_setpoint.png", "planar_view.png", "constraints.png", "trajectory.npz", "report.json"],
     }

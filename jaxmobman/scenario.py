@@ -369,7 +369,10 @@ def _check_arrays(source, joy, dt, obs, mask, q0) -> None:
 
 
 def save_scenarios(path: str | Path, scenarios: Scenario, extra: dict | None = None) -> Path:
-    """Write scenarios to ``path`` (.npz, DESIGN.md format), atomically (temp file + rename).
+    """Write scenarios to ``path`` atomically (temp file + rename).
+
+    The format: an .npz with ``joystick`` (N, T, 2), ``dt`` (), ``obstacles`` (N, K, 2),
+    ``obstacle_mask`` (N, K) bool and ``q0`` (N, 7), the fields of :class:`Scenario`.
 
     ``extra``: more named arrays to store beside them (e.g. a teleoperation session's live
     trajectory); :func:`load_scenarios` ignores them."""
@@ -391,7 +394,7 @@ def save_scenarios(path: str | Path, scenarios: Scenario, extra: dict | None = N
 
 
 def load_scenarios(path: str | Path, robot: Robot | None = None) -> Scenario:
-    """Read and validate a scenario file (.npz, DESIGN.md format).
+    """Read and validate a scenario file (.npz, the format of :func:`save_scenarios`).
 
     ``obstacle_mask`` defaults to all True and ``q0`` to the arm at (0.6, -1.2) rad, platform at the
     origin facing +x.

@@ -28,11 +28,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxmobman.closed_loop import _rollout, map_chunks
 from jaxmobman.control import Gains, PaperController
+from jaxmobman.controllers import constraint_names
 from jaxmobman.metrics import scenario_metrics, summarize
 from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.robot import Robot
-from jaxmobman.rollout import _rollout, map_chunks
 from jaxmobman.scenario import Scenario
 
 
@@ -65,11 +66,13 @@ def run_tier(
     gains: Gains | None = None,
     chunk_size: int = 256,
     plant=None,
+    controller=None,
 ) -> tuple[dict, Record, float]:
     """Run ``scenarios`` on ``tier``: ``(metrics as NumPy arrays, Record, wall seconds)``.
 
     ``plant`` overrides the tier's default plant (e.g. an :class:`~jaxmobman.mjx_plant.MJXPlant`
-    with other settings). Chunking follows the sweep: MJX at most 512 scenarios per device, the C
+    with other settings); ``controller`` any :class:`~jaxmobman.controllers.Controller` (default
+    ``PaperController()``). Chunking follows the sweep: MJX at most 512 scenarios per device, the C
     MuJoCo tier on one JAX device.
     """
     from jaxmobman.sweep import make_plant, tier_chunking
@@ -78,7 +81,7 @@ def run_tier(
     gains = Gains() if gains is None else gains
     plant = make_plant(tier, robot) if plant is None else plant
     chunk_size, devices = tier_chunking(tier, chunk_size)
-    fn = record_function(plant, PaperController(), scenarios.dt)
+    fn = record_function(plant, PaperController() if controller is None else controller, scenarios.dt)
     t0 = time.perf_counter()
     metrics, record = map_chunks(fn, scenarios, chunk_size, shared=(robot, gains), devices=devices)
     wall = time.perf_counter() - t0
@@ -120,8 +123,10 @@ def compare_tiers(
     gains: Gains | None = None,
     chunk_size: int = 256,
     log=print,
+    controller=None,
 ) -> tuple[dict, dict]:
-    """Run every tier on the same scenarios and compare each with ``reference``.
+    """Run every tier on the same scenarios under ``controller`` (default ``PaperController()``) and
+    compare each with ``reference``.
 
     Returns ``(report, arrays)``: ``report`` is JSON-ready (summaries, deviations, lags, slip,
     timings); ``arrays`` holds per-tier metrics and records and per-tier deviation arrays, for
@@ -136,13 +141,14 @@ def compare_tiers(
     results = {}
     for tier in tiers:
         log(f"sim-to-sim: {n} scenarios x {horizon} steps on tier {tier} ...")
-        results[tier] = run_tier(tier, scenarios, robot, gains, chunk_size)
+        results[tier] = run_tier(tier, scenarios, robot, gains, chunk_size, controller=controller)
         log(f"  {tier}: {results[tier][2]:.1f} s")
     ref_metrics, ref_record, _ = results[reference]
     report: dict = {"n": n, "horizon": horizon, "dt": dt, "reference": reference, "tiers": {}}
     arrays: dict = {"time": np.arange(horizon) * dt}
+    names = constraint_names(PaperController() if controller is None else controller)
     for tier, (metrics, record, wall) in results.items():
-        summary = summarize(metrics)
+        summary = summarize(metrics, names)
         entry = {
             "wall_s": wall,
             "control_steps_per_s": n * horizon / wall,

@@ -1,7 +1,7 @@
 """Batched evaluation sweeps: many scenarios, chunked, checkpointed, resumable.
 
 A sweep runs the single-scenario function ``metrics(rollout(scenario))`` over N scenarios in
-chunks of fixed size (:func:`jaxmobman.rollout.map_chunks` machinery). Each finished chunk is
+chunks of fixed size (:func:`jaxmobman.closed_loop.map_chunks` machinery). Each finished chunk is
 written to ``DIR/chunks/`` atomically, so an interrupted sweep resumed with ``resume=True``
 recomputes only the missing chunks; the final ``metrics.npz`` and ``summary.json`` are written
 atomically once every chunk is there. Scenario i depends only on ``(seed, i)`` (or on row i of
@@ -24,11 +24,12 @@ import jax
 import numpy as np
 
 from jaxmobman._util import atomic_write, format_rate
+from jaxmobman.closed_loop import _rollout, _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
 from jaxmobman.control import Gains, PaperController
+from jaxmobman.controllers import Controller, check_controller, constraint_names, controller_record
 from jaxmobman.metrics import Metrics, format_summary, scenario_metrics, summarize
 from jaxmobman.plant import KinematicPlant
 from jaxmobman.robot import Robot
-from jaxmobman.rollout import _rollout, _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
 
 TIERS = ("kinematic", "mjx", "mujoco")
@@ -117,7 +118,7 @@ def run_sweep(
     progress: bool = True,
     log: Callable[[str], None] = print,
     part: tuple[int, int] = (0, 1),
-    controller: PaperController | None = None,
+    controller: Controller | None = None,
 ) -> dict | None:
     """Run (or resume) a sweep, writing ``out/summary.json`` and ``out/metrics.npz``.
 
@@ -126,8 +127,9 @@ def run_sweep(
         ``config.generator``, chunk by chunk (scenario i from ``fold_in(key, i)``).
       out: output folder (created).
       gains, robot: defaults when None.
-      controller: the controller (default ``PaperController()``, every fix on); recorded in
-        ``summary.json`` as ``controller`` (its name and its switches).
+      controller: any :class:`~jaxmobman.controllers.Controller` (default ``PaperController()``,
+        every fix on); recorded in ``summary.json`` as ``controller`` (its name, class, options
+        and constraints).
       scenarios: a batch to run instead of drawing (e.g. loaded from a file), N >= config.n.
       resume: keep the finished chunks of an interrupted run with the same configuration.
       part: ``(index, count)``: run only chunks ``index, index + count, ...`` (one part per host
@@ -146,6 +148,7 @@ def run_sweep(
     out = Path(out)
     plant = make_plant(config.tier, robot)
     controller = PaperController() if controller is None else controller
+    check_controller(controller)
     size, devices = tier_chunking(config.tier, config.chunk_size)
     if size < _round_chunk(config.chunk_size):
         log(f"tier {config.tier}: chunks of {size} scenarios ({MJX_MAX_PER_DEVICE} per device at most)")
@@ -220,7 +223,7 @@ def run_sweep(
         return None
     parts = [dict(np.load(chunks_dir / _chunk_name(a, b))) for a, b in spans]
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in Metrics._fields}
-    summary = summarize(metrics)
+    summary = summarize(metrics, constraint_names(controller))
     summary.update(
         seed=config.seed,
         tier=config.tier,
@@ -251,7 +254,7 @@ def finished_or_run(
     config: SweepConfig,
     out: str | Path,
     gains: Gains | None = None,
-    controller: PaperController | None = None,
+    controller: Controller | None = None,
     progress: bool = False,
 ) -> dict:
     """The summary of the sweep folder ``out``: read when it holds a finished sweep of ``config.n``
@@ -264,15 +267,6 @@ def finished_or_run(
     return run_sweep(
         config, out, gains=gains, progress=progress, resume=True, log=lambda s: None, controller=controller
     )
-
-
-def controller_record(controller) -> dict:
-    """What ``summary.json`` says of the controller: its class, priority and every switch."""
-    record = {"name": type(controller).__name__}
-    for f in dataclasses.fields(controller):
-        value = getattr(controller, f.name)
-        record[f.name] = list(value) if isinstance(value, tuple) else value
-    return record
 
 
 def _chunk_name(start: int, stop: int) -> str:
@@ -318,7 +312,7 @@ def factorial_sweep(
     base: GeneratorConfig | None = None,
     gains: Gains | None = None,
     progress: bool = False,
-    controller: PaperController | None = None,
+    controller: Controller | None = None,
 ) -> list[dict]:
     """One sweep of ``n`` scenarios per combination of generator settings (a full factorial).
 

@@ -55,11 +55,12 @@ import numpy as np
 import optax
 
 from jaxmobman._util import atomic_write, ordered_mean, ordered_sum, safe_norm
+from jaxmobman.closed_loop import Trajectory, _rollout, map_chunks
 from jaxmobman.control import Gains, PaperController
+from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.metrics import scenario_metrics, summarize
 from jaxmobman.plant import KinematicPlant
 from jaxmobman.robot import Robot
-from jaxmobman.rollout import Trajectory, _rollout, map_chunks
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
 
 #: Tuned by default.
@@ -119,13 +120,15 @@ def _hinge(x: jax.Array, scale: float, temperature: float) -> jax.Array:
     return (t * jax.nn.softplus(x / t) / scale) ** 2
 
 
-def scenario_loss(traj: Trajectory, config: LossConfig) -> jax.Array:
-    """The surrogate loss () of one trajectory (module docstring)."""
+def scenario_loss(traj: Trajectory, config: LossConfig, robot: Robot) -> jax.Array:
+    """The surrogate loss () of one trajectory (module docstring); joint margins from ``traj.q``
+    and ``robot``'s limits, whatever constraints the controller has."""
     err2 = jnp.sum((traj.xi_ref - traj.xi) ** 2, axis=-1)
     tracking = ordered_mean(err2) / config.tracking_scale**2
     t = config.hinge_temperature
     clearance = ordered_mean(_hinge(config.clearance_margin - traj.clearance, config.clearance_margin, t))
-    margins = traj.indicators[:, 1:3]
+    qb = traj.q[:, 0:2]
+    margins = jnp.minimum(qb - robot.joint_limits[None, :, 0], robot.joint_limits[None, :, 1] - qb)
     joint = ordered_mean(jnp.sum(_hinge(config.joint_margin - margins, config.joint_margin, t), axis=-1))
     room = 1.0 - config.actuator_margin
     actuator = ordered_mean(_hinge(traj.u_ratio_raw - config.actuator_margin, room, t))
@@ -191,10 +194,21 @@ class Problem:
     plant: KinematicPlant = dataclasses.field(default_factory=KinematicPlant)
     priority: tuple[int, ...] = PaperController.priority
     checkpoint: bool = True
+    exact: Any = None  # the controller tuned (any jaxmobman.controllers.Controller); None: PaperController(priority)
 
     @property
-    def controller(self) -> PaperController:
-        return PaperController(self.priority, self.loss.switch_temperature)
+    def exact_controller(self):
+        """The controller whose gains are tuned and validated (exact arbitration)."""
+        return PaperController(self.priority) if self.exact is None else self.exact
+
+    @property
+    def controller(self):
+        """The controller differentiated: the exact one, with the straight-through relaxation of
+        the arbitration (``loss.switch_temperature``) when it is the paper's."""
+        exact = self.exact_controller
+        if isinstance(exact, PaperController) and self.loss.switch_temperature is not None:
+            return dataclasses.replace(exact, switch_temperature=self.loss.switch_temperature)
+        return exact
 
 
 def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario) -> jax.Array:
@@ -203,7 +217,7 @@ def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenari
 
     def one(sc):
         return scenario_loss(
-            _rollout(problem.plant, problem.controller, robot, gains, sc, problem.checkpoint), problem.loss
+            _rollout(problem.plant, problem.controller, robot, gains, sc, problem.checkpoint), problem.loss, robot
         )
 
     return jnp.mean(jax.vmap(one)(scenarios))
@@ -259,11 +273,11 @@ def split_population_loss(problem, robot, base, thetas: dict, scenarios: Scenari
 @functools.lru_cache(maxsize=16)
 def _validation_fn(problem: Problem, dt: float) -> Callable:
     """``(scenario, robot, gains) -> (Metrics, loss)`` with the exact controller; one per problem."""
-    exact = PaperController(problem.priority)
+    exact = problem.exact_controller
 
     def fn(sc: Scenario, robot: Robot, gains: Gains):
         traj = _rollout(problem.plant, exact, robot, gains, sc)
-        return scenario_metrics(robot, traj, dt), scenario_loss(traj, problem.loss)
+        return scenario_metrics(robot, traj, dt), scenario_loss(traj, problem.loss, robot)
 
     return fn
 
@@ -271,7 +285,7 @@ def _validation_fn(problem: Problem, dt: float) -> Callable:
 def evaluate(problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, chunk_size: int = 256) -> dict:
     """Exact metrics summary (as in ``summary.json``) and mean surrogate loss of ``gains`` on a set."""
     metrics, losses = map_chunks(_validation_fn(problem, scenarios.dt), scenarios, chunk_size, shared=(robot, gains))
-    summary = summarize(metrics)
+    summary = summarize(metrics, constraint_names(problem.exact_controller))
     summary["loss"] = float(np.mean(losses))
     return summary
 
@@ -388,6 +402,7 @@ def tune(
     history: dict[str, Any] = {
         "config": config.to_dict(),
         "loss_config": dataclasses.asdict(problem.loss),
+        "controller": controller_record(problem.exact_controller),
         "initial_gains": base.to_dict(),
         "records": [],
         "best": None,
@@ -490,7 +505,14 @@ def held_out(
     results = {}
     for name, gains, file in (("defaults", base, "summary_defaults.json"), ("tuned", tuned, "summary.json")):
         summary = evaluate(problem, robot, gains, test)
-        summary.update(seed=config.seed, tier="kinematic", horizon=config.horizon, gains=gains.to_dict(), n_test=n_test)
+        summary.update(
+            seed=config.seed,
+            tier="kinematic",
+            controller=controller_record(problem.exact_controller),
+            horizon=config.horizon,
+            gains=gains.to_dict(),
+            n_test=n_test,
+        )
         _write_json(out / file, summary)
         results[name] = summary
     return results

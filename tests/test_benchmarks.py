@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
+from jaxmobman.bench import numpy_controller as nc
 from jaxmobman.scenario import GeneratorConfig
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from benchmarks import numpy_controller as nc
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize("form", [nc.rollout_unrolled, nc.rollout_matrix])
@@ -27,11 +27,44 @@ def test_numpy_baselines_match_jaxmobman_in_float64(x64, key, form):
     np.testing.assert_allclose(u, traj.u_cmd, atol=1e-9)
 
 
-def test_bench_quick_writes_a_record_with_its_ratios(tmp_path):
-    from jaxmobman.cli import main
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """The package as a wheel installs it (not editable): built from this tree, installed into a
+    folder of its own, imported from there (``PYTHONPATH``) in a process started outside the tree."""
+    import subprocess
+
+    import shutil
+
+    tmp = tmp_path_factory.mktemp("wheel")
+    source = tmp / "source"  # a copy, so the build leaves nothing in this tree
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
+    shutil.copytree(ROOT / "jaxmobman", source / "jaxmobman", ignore=shutil.ignore_patterns("__pycache__"))
+    pip = [sys.executable, "-m", "pip", "-q"]
+    subprocess.run([*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp), str(source)], check=True)
+    (wheel,) = tmp.glob("jaxmobman-*.whl")
+    site = tmp / "site"
+    subprocess.run([*pip, "install", "--no-deps", "--target", str(site), str(wheel)], check=True)
+    return site
+
+
+def test_bench_runs_from_a_normal_install_and_writes_a_record_with_its_ratios(installed, tmp_path):
+    import os
+    import subprocess
 
     out = tmp_path / "bench.json"
-    assert main(["bench", "--quick", "--out", str(out)]) == 0
+    env = {**os.environ, "PYTHONPATH": str(installed)}
+    code = "import jaxmobman, sys; print(jaxmobman.__file__); sys.exit(jaxmobman.cli.main(sys.argv[1:]))"
+    run = subprocess.run(
+        [sys.executable, "-c", "import jaxmobman.cli; " + code, "bench", "--quick", "--out", str(out)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.splitlines()[0].startswith(str(installed))  # the installed copy, not this tree
     record = json.loads(out.read_text())
     for key in (
         "env_steps_per_s",
@@ -52,3 +85,8 @@ def test_bench_quick_writes_a_record_with_its_ratios(tmp_path):
     assert record["ratio_vs_numpy"] == pytest.approx(same / record["numpy_env_steps_per_s"])
     assert record["env_steps_per_s"] == record["controllers"]["paper"]["env_steps_per_s"]
     assert record["machine"]["cores"] >= 1
+    for name in jm.CONTROLLERS:  # every controller of the testbed, timed beside the paper's
+        assert record["controllers"][name]["env_steps_per_s"] > 0
+    assert record["controllers"]["qp"]["ratio_vs_paper"] == pytest.approx(
+        record["controllers"]["qp"]["env_steps_per_s"] / record["env_steps_per_s"]
+    )

@@ -10,8 +10,8 @@ import pytest
 
 import jaxmobman as jm
 from jaxmobman.cli import main as cli_main
+from jaxmobman.closed_loop import _rollout, batch_rollout
 from jaxmobman.mjx_plant import MJXPlant, MujocoPlant
-from jaxmobman.rollout import _rollout, batch_rollout
 from jaxmobman.scenario import GeneratorConfig, random_scenarios
 from jaxmobman.sim_to_sim import compare_tiers, platform_slip
 from jaxmobman.sweep import sweep_function
@@ -158,7 +158,10 @@ def test_sim_to_sim_report_on_shared_scenarios(slow_scenarios):
     report, arrays = compare_tiers(sc, ("kinematic", "mujoco"), log=lambda s: None)
     entry = report["tiers"]["mujoco"]
     assert entry["deviation"]["max_m"] == pytest.approx(float(arrays["mujoco"]["deviation"].max()))
-    assert sum(entry["outcome_vs_reference"].values()) == 4
+    ok = np.asarray(arrays["mujoco"]["metrics"]["success"], bool)
+    ref_ok = np.asarray(arrays["kinematic"]["metrics"]["success"], bool)
+    assert entry["outcome_vs_reference"]["both_succeed"] == int(np.sum(ok & ref_ok))
+    assert entry["outcome_vs_reference"]["only_this_succeeds"] == int(np.sum(ok & ~ref_ok))
     # Exact rolling in the kinematic tier: its odometry never slips.
     slip_v, slip_w = platform_slip(arrays["kinematic"]["record"], ROBOT, sc.dt)
     assert np.abs(slip_v).max() < 1e-3 and np.abs(slip_w).max() < 1e-2

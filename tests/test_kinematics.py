@@ -92,9 +92,19 @@ def test_kinematics_match_mujoco(x64, rng):
         np.testing.assert_allclose(jm.jacobian_bar(robot, jnp.asarray(q)), j_mj @ s, atol=1e-10)
 
 
-def test_manipulability_vanishes_only_at_rank_loss(x64):
+def test_manipulability_is_the_volume_of_jbar_and_the_arm_singularity_is_seen(x64):
+    """w = sqrt(det(J̄ J̄ᵀ)). With the arm stretched (qb2 = 0) the arm's own Jacobian loses rank
+    (its two columns are parallel) while the platform keeps J̄ of full rank: w stays positive and
+    the arm's manipulability |w_b| vanishes, which is why the indicator is min(w, |w_b|)."""
+    from jaxmobman.potentials import arm_manipulability
+
     robot = jm.Robot()
-    jb = jm.jacobian_bar(robot, jnp.asarray([0.3, -0.8, 0, 0, 0.2, 0, 0]))
-    w = jm.manipulability(robot, jnp.asarray([0.3, -0.8, 0, 0, 0.2, 0, 0]))
-    assert float(w) == pytest.approx(np.sqrt(np.linalg.det(np.asarray(jb @ jb.T))))
-    assert float(w) > 0.1
+    for qb2 in (-0.8, 0.0, np.pi):
+        q = jnp.asarray([0.3, qb2, 0, 0, 0.2, 0, 0])
+        jb = np.asarray(jm.jacobian_bar(robot, q))
+        assert float(jm.manipulability(robot, q)) == pytest.approx(np.sqrt(np.linalg.det(jb @ jb.T)))
+        assert np.linalg.matrix_rank(jb) == 2 and float(jm.manipulability(robot, q)) > 0.1
+        arm = jb[:, :2]
+        assert float(arm_manipulability(robot, q)) == pytest.approx(abs(np.linalg.det(arm)), abs=1e-12)
+    stretched = jnp.asarray([0.3, 0.0, 0, 0, 0.2, 0, 0])
+    assert np.linalg.matrix_rank(np.asarray(jm.jacobian_bar(robot, stretched))[:, :2], tol=1e-9) == 1

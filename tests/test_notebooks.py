@@ -9,6 +9,16 @@ from nbclient import NotebookClient
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
 
 SMALL = {
+    "controller_comparison.ipynb": {
+        "JAXMOBMAN_NB_N": "16",
+        "JAXMOBMAN_NB_HORIZON": "100",
+        "JAXMOBMAN_NB_FACTORIAL_N": "8",
+        "JAXMOBMAN_NB_FILLS": "0.5,1.0",
+        "JAXMOBMAN_NB_AGGRESSIVENESS": "0.8",
+        "JAXMOBMAN_NB_HARD_N": "8",
+        "JAXMOBMAN_NB_MUJOCO_N": "4",
+        "JAXMOBMAN_NB_CONTROLLERS": "paper,qp",
+    },
     "success_statistics.ipynb": {
         "JAXMOBMAN_NB_N": "48",
         "JAXMOBMAN_NB_FACTORIAL_N": "16",
@@ -40,7 +50,7 @@ def test_every_notebook_is_listed_and_stored_without_outputs():
 
 
 #: Notebooks run only by ``make test-slow`` (what they call is tested in the default suite too).
-SLOW = {"gain_tuning.ipynb"}
+SLOW = {"gain_tuning.ipynb", "dynamics_gap.ipynb"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(SMALL)])

@@ -107,8 +107,11 @@ def test_train_step_compiles_once(key):
     assert tu.loss_and_grad._cache_size() == size
 
 
-# Gradient tuning end to end also runs in test_cli_tune_writes_gains_history_and_held_out_summaries.
-@pytest.mark.parametrize("method", [pytest.param("grad", marks=pytest.mark.slow), "cmaes", "random"])
+# Gradient tuning end to end also runs in test_cli_tune_writes_gains_history_and_held_out_summaries;
+# the default suite keeps the cheapest method, the others run with the slow cases.
+@pytest.mark.parametrize(
+    "method", [pytest.param("grad", marks=pytest.mark.slow), pytest.param("cmaes", marks=pytest.mark.slow), "random"]
+)
 def test_tuning_lowers_the_held_out_loss(tmp_path, method):
     config = tu.TuneConfig(
         method=method, iterations=12, batch_size=16, n_train=32, n_val=32, horizon=300, validate_every=4, popsize=4
@@ -133,8 +136,14 @@ def test_cli_tune_writes_gains_history_and_held_out_summaries(tmp_path, capsys):
     assert "held-out success rate" in capsys.readouterr().out
     for name in ("gains.json", "history.json", "summary.json", "summary_defaults.json"):
         assert (tmp_path / name).exists(), name
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["n"] == 8 and 0.0 <= summary["success_rate"] <= 1.0
+    summary = json.loads((tmp_path / "summary_defaults.json").read_text())
+    # The held-out set is the 8 scenarios after the training and validation ones: evaluating the
+    # defaults there again gives the file's figures.
+    robot = jm.Robot()
+    test = jm.random_scenarios(jax.random.key(0), 8, jm.GeneratorConfig(horizon=100), robot, start=16)
+    again = tu.evaluate(tu.Problem(exact=jm.PaperController()), robot, jm.Gains(), test)
+    assert summary["n"] == 8 and summary["success_rate"] == again["success_rate"]
+    assert summary["tracking_rmse_mean"] == pytest.approx(again["tracking_rmse_mean"], rel=1e-6)
     with pytest.raises(SystemExit):
         main(["tune", "--out", str(tmp_path / "x"), "--parameters", "W,Mx"])
     assert "parameters" in capsys.readouterr().err

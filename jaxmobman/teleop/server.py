@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.teleop import protocol
 from jaxmobman.teleop.origin import SECURITY_HEADERS, OriginPolicy
 from jaxmobman.teleop.session import MAX_OBSTACLES, LiveSession
@@ -63,6 +62,7 @@ class TeleopServer:
         resync_periods: int = 10,
         origin_policy: OriginPolicy | None = None,
         log=print,
+        controller=None,
     ):
         if not (isinstance(max_sessions, int) and max_sessions >= 1):
             raise ValueError(f"max_sessions = {max_sessions!r}: expected an integer >= 1")
@@ -75,6 +75,7 @@ class TeleopServer:
         self.state_every = state_every
         self.resync_periods = resync_periods
         self.origin_policy = OriginPolicy() if origin_policy is None else origin_policy
+        self.controller = controller
         self.refused_origin = 0
         self.log = log
         self.sessions: dict[int, LiveSession] = {}
@@ -85,7 +86,7 @@ class TeleopServer:
         self.refused = 0
 
     def new_session(self) -> LiveSession:
-        return LiveSession(self.plant, self.scenario, self.robot, self.gains)
+        return LiveSession(self.plant, self.scenario, self.robot, self.gains, controller=self.controller)
 
     def warm_up(self) -> float:
         """Compile the live step before the first connection; returns seconds."""
@@ -202,7 +203,7 @@ class TeleopServer:
             robot={k: np.asarray(v).tolist() for k, v in robot.to_dict().items()},
             obstacle_influence=float(session.gains.obstacle_influence),
             max_obstacles=MAX_OBSTACLES,
-            constraints=list(CONSTRAINTS),
+            constraints=list(session.constraint_names),
             state_every=self.state_every,
             limits={"max_message_bytes": protocol.MAX_MESSAGE_BYTES, "world_limit_m": protocol.WORLD_LIMIT},
         )

@@ -1,9 +1,9 @@
 """One live robot: the jitted controller and plant stepped once per control period from the latest
 joystick value, with obstacles edited on line and recording to a scenario file.
 
-The live loop runs :func:`jaxmobman.rollout.closed_loop_step`, the very step :func:`~jaxmobman.rollout.rollout`
+The live loop runs :func:`jaxmobman.closed_loop.closed_loop_step`, the very step :func:`~jaxmobman.closed_loop.rollout`
 scans, with the same traced robot and gains, so a recording replayed by ``jaxmobman sweep
---scenarios FILE`` (or :func:`~jaxmobman.rollout.rollout`) follows the live trajectory: the loop is
+--scenarios FILE`` (or :func:`~jaxmobman.closed_loop.rollout`) follows the live trajectory: the loop is
 deterministic given the recorded set-points (``tests/test_teleop.py`` checks the replay).
 """
 
@@ -19,10 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmobman._util import float_dtype
+from jaxmobman.closed_loop import closed_loop_step, init_carry
 from jaxmobman.control import Gains, PaperController
-from jaxmobman.potentials import CONSTRAINTS
+from jaxmobman.controllers import constraint_names
 from jaxmobman.robot import Robot
-from jaxmobman.rollout import closed_loop_step, init_carry
 from jaxmobman.scenario import Scenario, paper_scenario, save_scenarios
 from jaxmobman.teleop.protocol import PICK_RADIUS
 
@@ -74,6 +74,7 @@ class LiveSession:
       robot, gains: defaults when None.
       dt: control period [s] (the scenario's when given).
       max_speed: operator speed [m/s] at full deflection.
+      controller: any :class:`~jaxmobman.controllers.Controller` (default ``PaperController()``).
     """
 
     def __init__(
@@ -84,9 +85,11 @@ class LiveSession:
         gains: Gains | None = None,
         dt: float | None = None,
         max_speed: float = MAX_SPEED,
+        controller=None,
     ):
         self.plant = plant
-        self.controller = PaperController()
+        self.controller = PaperController() if controller is None else controller
+        self.constraint_names = constraint_names(self.controller)
         self.robot = Robot() if robot is None else robot
         self.gains = Gains() if gains is None else gains
         base = paper_scenario() if scenario is None else scenario
@@ -174,7 +177,7 @@ class LiveSession:
             "speed_filtered": float(np.linalg.norm(row[_XI_DOT_F])),
             "alpha": float(row[_ALPHA]),
             "beta": float(row[_BETA]),
-            "active": CONSTRAINTS[active] if 0 <= active < len(CONSTRAINTS) else str(active),
+            "active": self.constraint_names[active] if 0 <= active < len(self.constraint_names) else str(active),
             "active_index": active,
             "potential": float(row[_POTENTIAL]),
             "clearance": float(row[_CLEARANCE]) if self.mask.any() else None,
@@ -238,7 +241,8 @@ class LiveSession:
         return None
 
     def stop_recording(self, path: str | Path) -> tuple[Path | None, int, str | None]:
-        """Write the recording as a one-scenario file (DESIGN.md format); returns (path, steps, error)."""
+        """Write the recording as a one-scenario file (the format of
+        :func:`~jaxmobman.scenario.save_scenarios`); returns (path, steps, error)."""
         rec = self.recording
         if rec is None:
             return None, 0, "record: not recording"

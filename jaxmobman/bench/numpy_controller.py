@@ -11,9 +11,14 @@ last guard, five PI actuator substeps with the exact unicycle step):
   (N, 4, 4) null-space projector, (N, 7, 4) S) and batched ``matmul`` / ``einsum``; with N = 1 it
   is also the per-step Python loop of a simple simulator.
 
-Both are written independently of the JAX code (only the parameters are read from jaxmobman's
-objects), so the agreement test in ``tests/test_benchmarks.py`` checks two implementations against
-each other.
+This is a transliteration, not an independent implementation: :func:`rollout_unrolled` follows
+the scalar form of ``PaperController.law_terms`` line by line (same formulas, same order), and
+:func:`rollout_matrix` the matrix form of ``ReferenceController``. It only reads the parameters
+from jaxmobman's objects. Its purpose is a baseline for throughput on the same arithmetic; the
+agreement test in ``tests/test_benchmarks.py`` checks that the transliteration is faithful (so the
+timing compares like with like). It does not validate the controller: a mistake copied into both
+would pass. The independent checks of the controller are the paper's equations against autodiff
+and the matrix form (``tests/test_fast_path.py``, ``tests/test_control.py``).
 """
 
 from __future__ import annotations

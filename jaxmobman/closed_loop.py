@@ -41,14 +41,11 @@ class Trajectory(NamedTuple):
     beta: jax.Array  # (T,) transition progress
     potential: jax.Array  # (T,) blended potential P(t)
     potentials: jax.Array  # (T, C) each constraint's potential
-    indicators: jax.Array  # (T, C) each constraint's indicator (clearance, margins, w)
+    indicators: jax.Array  # (T, C) each constraint's indicator, in the order of the controller's constraints
+    clearance: jax.Array  # (T,) [m] smallest platform clearance to an obstacle (whatever the constraints)
     k_f: jax.Array  # (T,) set-point filter gain
     saturated: jax.Array  # (T,) bool, an actuator hit its torque limit during the step
-
-    @property
-    def clearance(self) -> jax.Array:
-        """(T,) [m] smallest platform clearance to an obstacle."""
-        return self.indicators[..., 0]
+    infeasible: jax.Array  # (T,) bool, the controller could not meet all its constraints (QP controllers)
 
 
 def init_carry(plant, controller, robot: Robot, gains: Gains, q0: jax.Array, n_obstacles: int):
@@ -94,8 +91,10 @@ def closed_loop_step(
         potential=out.potential,
         potentials=out.potentials,
         indicators=out.indicators,
+        clearance=out.clearance,
         k_f=out.k_f,
         saturated=pout.saturated,
+        infeasible=out.infeasible,
     )
     measured = None if measure is None else measure(robot, plant_state.q)
     return (ctrl_state, plant_state, measured), row

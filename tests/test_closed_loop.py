@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
+from jaxmobman.closed_loop import map_chunks
 from jaxmobman.metrics import scenario_metrics, summarize, wilson_interval
-from jaxmobman.rollout import map_chunks
 
 PLANT, CTRL = jm.KinematicPlant(), jm.PaperController()
 
@@ -64,8 +64,7 @@ def test_summary_rates_agree_with_per_scenario_metrics():
     assert s["n"] == 6
     assert s["success_rate"] == pytest.approx(float(np.mean(m.success)))
     assert s["collision_rate"] == pytest.approx(float(np.mean(m.collision)))
-    lo, hi = s["success_ci95"]
-    assert lo <= s["success_rate"] <= hi
+    assert s["success_ci95"] == list(wilson_interval(int(np.sum(m.success)), 6))
     assert s["max_abs_u_ratio"] <= 1.0 + 1e-5
 
 
@@ -81,7 +80,7 @@ def test_metrics_detect_collision_and_joint_limit_violation():
     sc = small_batch(1)[0]
     traj = jm.rollout(PLANT, CTRL, robot, jm.Gains(), sc)
     bad = traj._replace(
-        indicators=traj.indicators.at[10, 0].set(-0.01),
+        clearance=traj.clearance.at[10].set(-0.01),
         q=traj.q.at[20, 1].set(2.6),
     )
     m = scenario_metrics(robot, bad, sc.dt)

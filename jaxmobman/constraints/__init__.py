@@ -1,0 +1,46 @@
+"""Secondary constraints as objects: indicator, thresholds and velocity damper (one file each).
+
+``DEFAULT_CONSTRAINTS`` are the paper's four, in the order of
+:data:`jaxmobman.potentials.CONSTRAINTS`: obstacle, the two joint limits, manipulability.
+A user's constraint is any object with the :class:`Constraint` protocol's ``name``,
+``indicator``, ``thresholds`` and ``damper``.
+"""
+
+from jaxmobman.constraints.base import (
+    Bounds,
+    Constraint,
+    Context,
+    indicators,
+    input_bounds,
+    intersect,
+    names,
+    thresholds,
+    unbounded,
+)
+from jaxmobman.constraints.joint_limit import JointLimitConstraint
+from jaxmobman.constraints.manipulability import ManipulabilityConstraint
+from jaxmobman.constraints.obstacle import ObstacleConstraint
+
+#: The paper's four constraints, highest priority first.
+DEFAULT_CONSTRAINTS = (
+    ObstacleConstraint(),
+    JointLimitConstraint(0),
+    JointLimitConstraint(1),
+    ManipulabilityConstraint(),
+)
+
+__all__ = [
+    "DEFAULT_CONSTRAINTS",
+    "Bounds",
+    "Constraint",
+    "Context",
+    "JointLimitConstraint",
+    "ManipulabilityConstraint",
+    "ObstacleConstraint",
+    "indicators",
+    "input_bounds",
+    "intersect",
+    "names",
+    "thresholds",
+    "unbounded",
+]

@@ -1,0 +1,102 @@
+r"""What every secondary constraint provides, and what it reads at one configuration.
+
+A constraint is an object with a ``name``, an ``indicator`` (a scalar, low on the dangerous
+side), activation and deactivation ``thresholds`` (for the paper's arbitration, and the
+distance at which a whole-body QP's damper engages), and a ``damper``: the bounds it puts on the
+control inputs :math:`u = [\dot q_{b1}, \dot q_{b2}, v, \omega]` this period. For this robot
+every damper bounds one input (the platform's obstacle clearance rate is :math:`-(n \cdot h)\,v`,
+O_p being the disc's centre; a joint's margin rate is its own rate), so a set of constraints
+gives a box on u: the form :func:`jaxmobman.qp.solve_box_qp` solves.
+
+The potentials and their gradients (the paper's redundancy term) are still in
+:mod:`jaxmobman.potentials`, for the four built-in constraints in their fixed order.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+
+from jaxmobman.robot import Robot
+
+
+class Context(NamedTuple):
+    """What a constraint reads at one configuration (computed once per control step)."""
+
+    robot: Robot
+    gains: Any  # jaxmobman.Gains
+    q: jax.Array  # (7,) measured configuration
+    clearance: jax.Array  # (K,) [m] platform clearance to each obstacle (large where masked)
+    n_dot_h: jax.Array  # (K,) each obstacle's unit normal (obstacle -> O_p) dotted with the heading
+    manipulability: jax.Array  # () w = sqrt(det(J̄ J̄ᵀ))
+    arm_manipulability: jax.Array  # () |w_b| = l1 l2 |sin qb2|
+    obstacles: jax.Array  # (K, 2) [m] point obstacles
+    mask: jax.Array  # (K,) bool, which of them exist
+
+
+class Bounds(NamedTuple):
+    """A box on the inputs: ``lower <= u <= upper``, each (4,)."""
+
+    lower: jax.Array
+    upper: jax.Array
+
+
+@runtime_checkable
+class Constraint(Protocol):
+    """A secondary constraint (see the module docstring)."""
+
+    name: str
+
+    def indicator(self, ctx: Context) -> jax.Array:
+        """() low on the dangerous side (a clearance [m], a margin [rad], a manipulability)."""
+
+    def thresholds(self, gains) -> tuple[jax.Array, jax.Array]:
+        """``(on, off)``: the indicator activates the constraint below ``on`` and releases it
+        above ``off`` (``on < off``)."""
+
+    def damper(self, ctx: Context) -> Bounds | None:
+        """The bounds this constraint puts on u this period, or None for none."""
+
+
+def unbounded(robot: Robot) -> Bounds:
+    """The rated speeds: ``-u_max <= u <= u_max``."""
+    return Bounds(-robot.u_max, robot.u_max)
+
+
+def intersect(robot: Robot, dampers: list[Bounds | None]) -> Bounds:
+    """The box of the rated speeds narrowed by every damper (lower <= 0 <= upper is kept)."""
+    box = unbounded(robot)
+    lower, upper = box.lower, box.upper
+    for b in dampers:
+        if b is not None:
+            lower, upper = jnp.maximum(lower, b.lower), jnp.minimum(upper, b.upper)
+    return Bounds(lower, upper)
+
+
+def input_bounds(constraints, ctx: Context) -> Bounds:
+    """The rated speeds narrowed by the dampers of ``constraints`` at ``ctx``."""
+    return intersect(ctx.robot, [c.damper(ctx) for c in constraints])
+
+
+def indicators(constraints, ctx: Context) -> jax.Array:
+    """(C,) every constraint's indicator, in the order of ``constraints``."""
+    return jnp.stack([c.indicator(ctx) for c in constraints])
+
+
+def thresholds(constraints, gains) -> tuple[jax.Array, jax.Array]:
+    """(C,) activation and (C,) deactivation thresholds, in the order of ``constraints``."""
+    pairs = [c.thresholds(gains) for c in constraints]
+    return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
+
+
+def names(constraints) -> tuple[str, ...]:
+    """The constraints' names; raises ValueError if two share one or a name is not a string."""
+    out = tuple(getattr(c, "name", None) for c in constraints)
+    for c, name in zip(constraints, out):
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"constraint {c!r}: expected a non-empty string attribute 'name', got {name!r}")
+    if len(set(out)) != len(out):
+        raise ValueError(f"constraints: names must be unique, got {list(out)}")
+    return out
