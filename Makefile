@@ -45,16 +45,19 @@ browser:
 	  echo "installing Debian's chromium for the browser test"; \
 	  $$SUDO apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium >/dev/null; }
 
-## Lint and the default test suite (what CI runs).
+## Lint and the default test suite (what CI runs). One worker more than the cores: the tests spend
+## much of their time compiling (one core each) and waiting on subprocesses, so a third worker on
+## two cores keeps both busy (measured here: 8 min 15 s against 10 min 32 s with two).
+TEST_WORKERS ?= $(shell $(PYTHON) -c "import os; print(len(os.sched_getaffinity(0)) + 1)")
 test: $(STAMP) lint browser
-	$(BIN)/pytest -q -m "not slow" -n auto --dist loadfile
+	$(BIN)/pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile
 
 ## The slow cases only.
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m slow
 
 test-all: $(STAMP) lint browser
-	$(BIN)/pytest -q -n auto --dist loadfile
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,7 +1,7 @@
 """Throughput of the dynamics tiers, measured side by side: MJX, C MuJoCo, and open-loop ``mujoco.rollout``.
 
 Run with ``python benchmarks/dynamics.py [--out FILE]`` (``make bench-dynamics``). In one process,
-with the same model (:func:`jaxmobman.mjx_plant.robot_mjcf`, 5 ms physics steps, 2 per 10 ms
+with the same model (:func:`jaxmobman.plants.mjcf.robot_mjcf`, 5 ms physics steps, 2 per 10 ms
 control period) and N = 1024 random scenarios of T control steps:
 
 1. **anchor**: ``mujoco.rollout`` alone with open-loop controls, on every core, as one call of
@@ -65,7 +65,7 @@ def measure_anchor(n: int, horizon: int, substeps: int, repeats: int) -> dict:
     from mujoco import rollout
 
     import jaxmobman as jm
-    from jaxmobman.mjx_plant import MujocoPlant
+    from jaxmobman.plants import MujocoPlant
     from jaxmobman.sim_to_sim import run_tier
 
     robot = jm.Robot()
@@ -117,12 +117,12 @@ def measure_tier(tier: str, n: int, horizon: int, repeats: int, **settings) -> d
 
     import jaxmobman as jm
     from jaxmobman.closed_loop import chunk_runner
-    from jaxmobman.mjx_plant import make_physical_plant
+    from jaxmobman.plants import make_plant
     from jaxmobman.sweep import sweep_function, tier_chunking
 
     robot, gains = jm.Robot(), jm.Gains()
     scenarios = _scenarios(n, horizon)
-    plant = make_physical_plant(tier, robot, **settings)
+    plant = make_plant(tier, robot, **settings)
     fn = sweep_function(plant, jm.PaperController(), scenarios.dt)
     chunk, devices = tier_chunking(tier, n)
     devices = jax.local_devices() if devices is None else devices
@@ -176,11 +176,9 @@ def agreement(n: int = 32, horizon: int = 300) -> dict:
     sc = _scenarios(n, horizon)
     out = {}
     for tier in ("mjx", "mujoco"):
-        from jaxmobman.mjx_plant import make_physical_plant
+        from jaxmobman.plants import make_plant
 
-        out[tier] = np.asarray(
-            batch_rollout(make_physical_plant(tier, robot), jm.PaperController(), robot, jm.Gains(), sc).xi
-        )
+        out[tier] = np.asarray(batch_rollout(make_plant(tier, robot), jm.PaperController(), robot, jm.Gains(), sc).xi)
     dev = np.linalg.norm(out["mjx"] - out["mujoco"], axis=-1)
     return {
         "scenarios": n,

@@ -32,7 +32,7 @@ if str(HERE.parent) not in sys.path:
 
 def _plant(tier: str):
     import jaxmobman as jm
-    from jaxmobman.sweep import make_plant
+    from jaxmobman.plants import make_plant
 
     return make_plant(tier, jm.Robot())
 

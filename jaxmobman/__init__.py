@@ -25,7 +25,7 @@ from jaxmobman.kinematics import (
     redundant_solution,
     weighted_pinv,
 )
-from jaxmobman.plant import KinematicPlant, PlantOutput, PlantState
+from jaxmobman.plants import KinematicPlant, Plant, PlantOutput, PlantState
 from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import (
@@ -42,7 +42,7 @@ from jaxmobman.scenario import (
 __version__ = "0.1.0"
 
 #: The dynamics tier's plants, imported on first use (they load MuJoCo and MJX).
-_LAZY = {"MJXPlant": "jaxmobman.mjx_plant", "MujocoPlant": "jaxmobman.mjx_plant"}
+_LAZY = {"MJXPlant": "jaxmobman.plants", "MujocoPlant": "jaxmobman.plants"}
 
 
 def __getattr__(name: str):
@@ -68,6 +68,7 @@ __all__ = [
     "MujocoPlant",
     "PaperController",
     "PaperQP",
+    "Plant",
     "PlantOutput",
     "PlantState",
     "Robot",

@@ -84,18 +84,61 @@ def as_float_array(owner: str, name: str, value: Any, shape: tuple[int, ...]) ->
         if tuple(value.shape) != shape:
             raise ValueError(f"{owner}.{name}: expected shape {shape}, got {tuple(value.shape)}")
         return value
+    bad = _non_number(value)
+    if bad is not None:
+        raise ValueError(
+            f"{owner}.{name}: expected numbers (shape {shape}), got {type(bad).__name__} {_short(repr(bad))}"
+        )
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{owner}.{name}: expected a float array of shape {shape}, got {value!r}") from exc
+        raise ValueError(f"{owner}.{name}: expected a float array of shape {shape}, got {_short(repr(value))}") from exc
     if arr.shape != shape:
         if arr.ndim == 0 and shape != ():
             arr = np.full(shape, float(arr))
         else:
             raise ValueError(f"{owner}.{name}: expected shape {shape}, got shape {arr.shape} ({value!r})")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{owner}.{name}: expected finite values, got {arr.tolist()}")
+        raise ValueError(f"{owner}.{name}: expected finite values, got {_short(arr.tolist())}")
+    magnitude = np.abs(arr)
+    if np.any(magnitude > MAX_MAGNITUDE):
+        raise ValueError(f"{owner}.{name}: {_short(arr.tolist())}: expected values within +-{MAX_MAGNITUDE:g}")
+    if np.any((magnitude > 0) & (magnitude < MIN_MAGNITUDE)):
+        raise ValueError(
+            f"{owner}.{name}: {_short(arr.tolist())}: a nonzero value below {MIN_MAGNITUDE:g} in magnitude "
+            "(it would round to 0 in float32)"
+        )
     return jnp.asarray(arr, dtype=float_dtype())
+
+
+#: Largest magnitude of a validated parameter (robot, gains): finite in float32 with room to spare,
+#: and far beyond any physical value of this robot or its controllers.
+MAX_MAGNITUDE = 1e6
+#: Smallest nonzero magnitude of a validated parameter (float32 keeps ~1e-38; values below 1e-12
+#: are typing errors here, not gains).
+MIN_MAGNITUDE = 1e-12
+
+
+def _short(text: Any, limit: int = 120) -> str:
+    text = str(text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _non_number(value: Any):
+    """The first entry of ``value`` that is not a real number (strings and booleans are not), or None."""
+    if isinstance(value, str | bytes | bool | np.bool_ | complex):
+        return value
+    if isinstance(value, list | tuple):
+        for item in value:
+            bad = _non_number(item)
+            if bad is not None:
+                return bad
+        return None
+    if isinstance(value, np.ndarray) and not (
+        np.issubdtype(value.dtype, np.integer) or np.issubdtype(value.dtype, np.floating)
+    ):
+        return value
+    return None
 
 
 def require(owner: str, name: str, value: Any, ok: bool, expected: str) -> None:

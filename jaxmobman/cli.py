@@ -77,6 +77,8 @@ def configure_host_devices(count: int | None = None) -> int | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from jaxmobman.plants import TIERS
+
     parser = argparse.ArgumentParser(
         prog="jaxmobman",
         description="Differentiable batch simulator of a wheeled mobile manipulator under the reactive "
@@ -102,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--tier",
         default="kinematic",
-        choices=["kinematic", "mjx", "mujoco"],
+        choices=TIERS,
         help="plant: kinematic (default), mjx or mujoco",
     )
     sw.add_argument(
@@ -202,9 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tp.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     tp.add_argument("--port", type=_port, default=8765, help="TCP port (default 8765)")
-    tp.add_argument(
-        "--tier", default="kinematic", choices=["kinematic", "mjx", "mujoco"], help="plant (default kinematic)"
-    )
+    tp.add_argument("--tier", default="kinematic", choices=TIERS, help="plant (default kinematic)")
     tp.add_argument("--scenario", default=None, help="scenario file: initial configuration and obstacles (first row)")
     tp.add_argument("--gains", default=None, help="gains.json (default: the defaults)")
     tp.add_argument("--record-dir", default="runs/teleop", help="where recordings go (default runs/teleop)")
@@ -394,7 +394,7 @@ def _sweep(parser, args) -> int:
     scenarios = None
     digest = None
     if args.scenarios is not None:
-        scenarios = _load_scenario_file(parser, "--scenarios", args.scenarios)
+        scenarios = _load_scenario_file(parser, "--scenarios", args.scenarios, max_n=args.n)
         available = scenarios.batch_size
         if args.n is not None and args.n > available:
             parser.error(f"--n {args.n}: the scenario file {args.scenarios} holds only {available} scenarios")
@@ -456,23 +456,23 @@ def _sweep(parser, args) -> int:
     return 0
 
 
-def _load_scenario_file(parser, flag: str, path: str):
+def _load_scenario_file(parser, flag: str, path: str, max_n: int | None = None):
     from jaxmobman.scenario import ScenarioError, load_scenarios
 
     try:
-        return load_scenarios(path)
+        return load_scenarios(path, max_n=max_n)
     except ScenarioError as exc:
         parser.error(f"{flag}: {exc}")
 
 
 def _teleop(parser, args) -> int:
     gains = _load_gains(parser, args.gains)
-    scenario = None if args.scenario is None else _load_scenario_file(parser, "--scenario", args.scenario)
+    scenario = None if args.scenario is None else _load_scenario_file(parser, "--scenario", args.scenario, max_n=1)
     _check_writable(parser, args.record_dir)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(f"teleop: listening on {args.host}: anyone who can reach it can drive the robot", file=sys.stderr)
+    from jaxmobman.plants import make_plant
     from jaxmobman.robot import Robot
-    from jaxmobman.sweep import make_plant
     from jaxmobman.teleop.origin import OriginPolicy
     from jaxmobman.teleop.server import TeleopServer, serve
 

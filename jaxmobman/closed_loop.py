@@ -12,16 +12,20 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from jaxmobman.control import Gains, PaperController
+from jaxmobman.control import Gains
+from jaxmobman.plants import check_robot
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import Scenario
+
+if TYPE_CHECKING:
+    from jaxmobman.controllers import Controller
 
 
 class Trajectory(NamedTuple):
@@ -53,11 +57,9 @@ def init_carry(plant, controller, robot: Robot, gains: Gains, q0: jax.Array, n_o
     state, measured terms)``, as :func:`closed_loop_step` takes it."""
     plant_state = plant.init(robot, q0)
     ctrl_state = controller.init(robot, gains, q0, n_obstacles)
-    # A controller with a ``measure`` gets the trigonometric terms of q computed once, at the end of
-    # the step that produced q, and carried over (see PaperController.step).
-    measure = getattr(controller, "measure", None)
-    measured = None if measure is None else measure(robot, q0)
-    return ctrl_state, plant_state, measured
+    # The controller's measured terms of q (the trigonometric terms, for the paper's) are computed
+    # once, at the end of the step that produced q, and carried over (see PaperController.step).
+    return ctrl_state, plant_state, controller.measure(robot, q0)
 
 
 def closed_loop_step(
@@ -70,10 +72,8 @@ def closed_loop_step(
     once per period, so a recorded session replays to the same trajectory.
     """
     ctrl_state, plant_state, measured = carry
-    measure = getattr(controller, "measure", None)
     q = plant_state.q
-    extra = {} if measure is None else {"arm": measured}
-    ctrl_state, out = controller.step(robot, gains, ctrl_state, q, xi_dot_cmd, obstacles, obstacle_mask, dt, **extra)
+    ctrl_state, out = controller.step(robot, gains, ctrl_state, q, xi_dot_cmd, obstacles, obstacle_mask, dt, measured)
     plant_state, pout = plant.step(robot, plant_state, out.u, dt)
     row = Trajectory(
         q=q,
@@ -96,8 +96,7 @@ def closed_loop_step(
         saturated=pout.saturated,
         infeasible=out.infeasible,
     )
-    measured = None if measure is None else measure(robot, plant_state.q)
-    return (ctrl_state, plant_state, measured), row
+    return (ctrl_state, plant_state, controller.measure(robot, plant_state.q)), row
 
 
 def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario, checkpoint: bool = False) -> Trajectory:
@@ -115,23 +114,35 @@ def _rollout(plant, controller, robot: Robot, gains: Gains, scenario: Scenario, 
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def rollout(plant, controller: PaperController, robot: Robot, gains: Gains, scenario: Scenario) -> Trajectory:
-    """Run one scenario closed loop and return its :class:`Trajectory` (jitted).
-
-    Args:
-      plant: a plant object with ``init(robot, q0)`` and ``step(robot, state, u, dt)`` (static,
-        hashable), e.g. :class:`~jaxmobman.plant.KinematicPlant`.
-      controller: the controller (static), e.g. :class:`~jaxmobman.control.PaperController`.
-      robot, gains: traced parameters; gradients flow into them.
-      scenario: one scenario (no batch axis).
-    """
+def _rollout_jit(plant, controller, robot: Robot, gains: Gains, scenario: Scenario) -> Trajectory:
     return _rollout(plant, controller, robot, gains, scenario)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def batch_rollout(plant, controller, robot: Robot, gains: Gains, scenarios: Scenario) -> Trajectory:
-    """:func:`rollout` vmapped over a batch of scenarios (leading axis N); same robot and gains."""
+def _batch_rollout_jit(plant, controller, robot: Robot, gains: Gains, scenarios: Scenario) -> Trajectory:
     return jax.vmap(lambda sc: _rollout(plant, controller, robot, gains, sc))(scenarios)
+
+
+def rollout(plant, controller: Controller, robot: Robot, gains: Gains, scenario: Scenario) -> Trajectory:
+    """Run one scenario closed loop and return its :class:`Trajectory` (jitted).
+
+    Args:
+      plant: a :class:`~jaxmobman.plants.Plant` (static, hashable), e.g.
+        :class:`~jaxmobman.plants.KinematicPlant`; a physical plant must model ``robot``
+        (:func:`~jaxmobman.plants.check_robot`, ValueError otherwise).
+      controller: a :class:`~jaxmobman.controllers.Controller` (static), e.g.
+        :class:`~jaxmobman.control.PaperController`.
+      robot, gains: traced parameters; gradients flow into them.
+      scenario: one scenario (no batch axis).
+    """
+    check_robot(plant, robot)
+    return _rollout_jit(plant, controller, robot, gains, scenario)
+
+
+def batch_rollout(plant, controller: Controller, robot: Robot, gains: Gains, scenarios: Scenario) -> Trajectory:
+    """:func:`rollout` vmapped over a batch of scenarios (leading axis N); same robot and gains."""
+    check_robot(plant, robot)
+    return _batch_rollout_jit(plant, controller, robot, gains, scenarios)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -32,6 +32,7 @@ import numpy as np
 
 from jaxmobman import arbitration, constraints, setpoint
 from jaxmobman._util import (
+    _short,
     as_float_array,
     check_positive,
     is_concrete,
@@ -68,6 +69,9 @@ from jaxmobman.potentials import (
     tangential_direction,
 )
 from jaxmobman.robot import Robot
+
+#: Largest gains file read [bytes] (one written by ``to_dict`` is under 2 KB).
+MAX_GAINS_FILE_BYTES = 1 << 20
 
 _GAIN_SHAPES: dict[str, tuple[int, ...]] = {
     "W": (2,),
@@ -222,7 +226,7 @@ class Gains:
         if missing:
             raise ValueError(f"{source}: missing gains {missing}; expected every key of {list(_GAIN_SHAPES)}")
         if unknown:
-            raise ValueError(f"{source}: unknown gains {unknown}; expected only {list(_GAIN_SHAPES)}")
+            raise ValueError(f"{source}: unknown gains {_short(unknown)}; expected only {list(_GAIN_SHAPES)}")
         try:
             return cls(**data)
         except ValueError as exc:
@@ -232,12 +236,22 @@ class Gains:
     def load(cls, path: str | Path) -> Gains:
         """Read a ``gains.json`` file; errors name the file and the offending key."""
         path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"{path}: is a directory, expected a gains.json file")
         try:
-            data = json.loads(path.read_text())
+            size = path.stat().st_size
         except FileNotFoundError:
             raise ValueError(f"{path}: gains file not found") from None
+        if size > MAX_GAINS_FILE_BYTES:
+            raise ValueError(f"{path}: {size} bytes; a gains file is a few KB (at most {MAX_GAINS_FILE_BYTES})")
+        try:
+            data = json.loads(path.read_text())
+        except UnicodeDecodeError:
+            raise ValueError(f"{path}: not a text (JSON) file") from None
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON ({exc})") from None
+            raise ValueError(f"{path}: not valid JSON ({_short(exc)})") from None
+        except RecursionError:
+            raise ValueError(f"{path}: JSON nested too deeply; expected an object of gains") from None
         return cls.from_dict(data, source=str(path))
 
     def potential_params(self, joint_barrier: bool = False, arm_manipulability: bool = False) -> PotentialParams:

@@ -12,7 +12,7 @@ from jaxmobman.closed_loop import rollout
 from jaxmobman.control import Gains, PaperController
 from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.metrics import scenario_metrics
-from jaxmobman.plant import KinematicPlant
+from jaxmobman.plants import KinematicPlant
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import paper_scenario
 

@@ -69,7 +69,7 @@ class GeneratorConfig:
     Attributes:
       horizon: control steps T per scenario.
       dt: [s] control period.
-      n_obstacles: K, obstacle slots per field.
+      n_obstacles: K, obstacle slots per field (0: an empty field, one masked slot).
       obstacle_fill: in [0, 1]: probability that a slot holds an obstacle (density control).
       layout: "uniform" (spread over an annulus), "clusters" (groups of obstacles) or
         "corridor" (two rows of obstacles along a random direction through the start).
@@ -152,8 +152,13 @@ def random_joystick(key: jax.Array, config: GeneratorConfig) -> jax.Array:
 
 
 def random_obstacles(key: jax.Array, config: GeneratorConfig, start: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Obstacles (K, 2) [m] and mask (K,) around ``start`` (2,), none within ``free_radius``."""
+    """Obstacles (K, 2) [m] and mask (K,) around ``start`` (2,), none within ``free_radius``.
+
+    With ``n_obstacles = 0`` the field is empty: one slot, masked out (K = 1), so every
+    reduction over obstacles has something to reduce."""
     n = config.n_obstacles
+    if n == 0:
+        return jnp.zeros((1, 2), start.dtype), jnp.zeros((1,), bool)
     k = jax.random.split(key, 6)
     lo2, hi2 = config.free_radius**2, config.extent**2
     if config.layout == "uniform":
@@ -393,34 +398,138 @@ def save_scenarios(path: str | Path, scenarios: Scenario, extra: dict | None = N
     return path
 
 
-def load_scenarios(path: str | Path, robot: Robot | None = None) -> Scenario:
+#: Most bytes of array data a scenario file may hold, read from the arrays' headers before loading.
+MAX_FILE_BYTES = 4 << 30
+#: Physical ranges of a scenario file's values (all finite in float32 well within them).
+LIMITS = {
+    "dt": (1e-4, 1.0),  # [s] control period
+    "joystick": 20.0,  # [m/s] largest set-point component
+    "obstacles": 1e4,  # [m] largest coordinate
+    "q0": 1e4,  # [m, rad] largest coordinate or angle
+}
+#: Arrays with one row per scenario (``max_n`` limits how many rows are read).
+PER_SCENARIO = ("joystick", "obstacles", "obstacle_mask", "q0")
+
+
+def _short(text: object, limit: int = 160) -> str:
+    text = str(text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _read_npz(path: Path, max_n: int | None) -> dict[str, np.ndarray]:
+    """The arrays of an .npz archive, each header checked before its data is read (no pickles,
+    a size limit, at most ``max_n`` rows of the per-scenario arrays)."""
+    import zipfile
+    import zlib
+
+    source = str(path)
+    if path.is_dir():
+        raise ScenarioError(f"{source}: is a directory, expected a scenario file (.npz)")
+    if not path.exists():
+        raise ScenarioError(f"{source}: scenario file not found")
+    with open(path, "rb") as f:
+        head = f.read(6)
+    if head == b"\x93NUMPY":
+        raise ScenarioError(
+            f"{source}: a single array (.npy); expected an .npz archive holding joystick, dt, obstacles "
+            "(and optionally obstacle_mask, q0), as save_scenarios writes"
+        )
+    if not head:
+        raise ScenarioError(f"{source}: the file is empty; expected an .npz archive")
+    if not zipfile.is_zipfile(path):
+        raise ScenarioError(f"{source}: not an .npz archive (no zip directory: truncated, or another format)")
+    arrays, total = {}, 0
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                name = info.filename[:-4]
+                with archive.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    if version == (1, 0):
+                        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+                    else:
+                        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+                    if dtype.hasobject:
+                        raise ScenarioError(f"{source}: {name} holds Python objects ({dtype}); pickles are refused")
+                    rows = shape
+                    if max_n is not None and name in PER_SCENARIO and len(shape) >= 1 and not fortran:
+                        rows = (min(shape[0], max_n), *shape[1:])
+                    nbytes = int(np.prod(rows, dtype=np.int64)) * dtype.itemsize
+                    total += nbytes
+                    if total > MAX_FILE_BYTES:
+                        raise ScenarioError(
+                            f"{source}: {name} is {shape} {dtype} by its header: the file's arrays would take "
+                            f"{total / 2**30:.3g} GiB, beyond the {MAX_FILE_BYTES / 2**30:.3g} GiB limit"
+                            + ("" if max_n is None else " (even with --n limiting the rows read)")
+                        )
+                    data = f.read(nbytes)
+                    if len(data) < nbytes:
+                        raise ScenarioError(f"{source}: {name} is truncated ({len(data)} of {nbytes} bytes)")
+                    arrays[name] = np.frombuffer(data, dtype).reshape(rows, order="F" if fortran else "C").copy()
+    except ScenarioError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
+        raise ScenarioError(f"{source}: not a readable .npz archive ({type(exc).__name__}: {_short(exc)})") from None
+    return arrays
+
+
+def _check_ranges(source: str, arrays: dict) -> None:
+    for name in ("joystick", "obstacles", "q0"):
+        arr = arrays.get(name)
+        if arr is None:
+            continue
+        if not np.issubdtype(arr.dtype, np.floating):
+            raise ScenarioError(f"{source}: {name} has dtype {arr.dtype}: expected a real float array")
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(arr) | (np.abs(arr) > LIMITS[name])
+        if bad.any():
+            index = tuple(int(v) for v in np.argwhere(bad)[0])
+            raise ScenarioError(
+                f"{source}: {name}{list(index)} = {_short(arr[index], 40)}: expected a finite value within "
+                f"+-{LIMITS[name]:g}"
+            )
+
+
+def load_scenarios(path: str | Path, robot: Robot | None = None, max_n: int | None = None) -> Scenario:
     """Read and validate a scenario file (.npz, the format of :func:`save_scenarios`).
 
     ``obstacle_mask`` defaults to all True and ``q0`` to the arm at (0.6, -1.2) rad, platform at the
-    origin facing +x.
+    origin facing +x; a file with no obstacle slot (K = 0) gets one empty slot. ``max_n`` reads at
+    most that many scenarios. Every array's header is checked before its data is read (no pickled
+    objects, at most :data:`MAX_FILE_BYTES`), and values must be finite and within :data:`LIMITS`.
 
     Raises:
-      ScenarioError: for a missing file or array, or any problem :func:`validate_scenarios` finds.
+      ScenarioError: naming the file and the problem: missing, empty, truncated or not an .npz
+        archive, a missing array, a dtype, a shape, a value out of range, or any problem
+        :func:`validate_scenarios` finds. Nothing is written.
     """
     path = Path(path)
     source = str(path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except FileNotFoundError:
-        raise ScenarioError(f"{source}: scenario file not found") from None
-    except (OSError, ValueError) as exc:
-        raise ScenarioError(f"{source}: not a readable .npz file ({exc})") from None
+    if max_n is not None and not (isinstance(max_n, int) and max_n >= 1):
+        raise ValueError(f"load_scenarios: max_n = {max_n!r}: expected an integer >= 1 or None")
+    arrays = _read_npz(path, max_n)
     for name in ("joystick", "dt", "obstacles"):
         if name not in arrays:
-            raise ScenarioError(f"{source}: missing array '{name}' (has {sorted(arrays)})")
+            raise ScenarioError(f"{source}: missing array '{name}' (has {_short(sorted(arrays))})")
     joy = arrays["joystick"]
-    if arrays["dt"].size != 1:
-        raise ScenarioError(f"{source}: dt has shape {arrays['dt'].shape}: expected a scalar [s]")
-    dt = float(arrays["dt"].reshape(()))
+    raw_dt = arrays["dt"]
+    if raw_dt.size != 1:
+        raise ScenarioError(f"{source}: dt has shape {raw_dt.shape}: expected a scalar [s]")
+    if not (np.issubdtype(raw_dt.dtype, np.floating) or np.issubdtype(raw_dt.dtype, np.integer)):
+        raise ScenarioError(f"{source}: dt has dtype {raw_dt.dtype}: expected a real number [s]")
+    dt = float(raw_dt.reshape(()))
+    lo, hi = LIMITS["dt"]
+    if not (np.isfinite(dt) and lo <= dt <= hi):
+        raise ScenarioError(f"{source}: dt = {dt:.4g}: expected a control period in [{lo:g}, {hi:g}] s")
+    _check_ranges(source, arrays)
     obs = arrays["obstacles"]
     n = joy.shape[0] if joy.ndim >= 1 else 0
     mask = arrays.get("obstacle_mask", np.ones(obs.shape[:2], bool) if obs.ndim == 3 else np.ones((0,), bool))
+    if obs.ndim == 3 and obs.shape[1] == 0 and mask.shape == obs.shape[:2]:  # K = 0: one empty slot
+        obs = np.zeros((obs.shape[0], 1, 2), obs.dtype)
+        mask = np.zeros((obs.shape[0], 1), bool)
     default_q0 = np.array([0.6, -1.2, 0, 0, 0, 0, 0], np.float64)
     q0 = arrays.get("q0", np.tile(default_q0, (max(n, 0), 1)))
     _check_arrays(source, joy, dt, obs, mask, q0)

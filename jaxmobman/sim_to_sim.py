@@ -70,16 +70,18 @@ def run_tier(
 ) -> tuple[dict, Record, float]:
     """Run ``scenarios`` on ``tier``: ``(metrics as NumPy arrays, Record, wall seconds)``.
 
-    ``plant`` overrides the tier's default plant (e.g. an :class:`~jaxmobman.mjx_plant.MJXPlant`
+    ``plant`` overrides the tier's default plant (e.g. an :class:`~jaxmobman.plants.mjx.MJXPlant`
     with other settings); ``controller`` any :class:`~jaxmobman.controllers.Controller` (default
     ``PaperController()``). Chunking follows the sweep: MJX at most 512 scenarios per device, the C
     MuJoCo tier on one JAX device.
     """
-    from jaxmobman.sweep import make_plant, tier_chunking
+    from jaxmobman.plants import check_robot, make_plant
+    from jaxmobman.sweep import tier_chunking
 
     robot = Robot() if robot is None else robot
     gains = Gains() if gains is None else gains
     plant = make_plant(tier, robot) if plant is None else plant
+    check_robot(plant, robot)
     chunk_size, devices = tier_chunking(tier, chunk_size)
     fn = record_function(plant, PaperController() if controller is None else controller, scenarios.dt)
     t0 = time.perf_counter()

@@ -23,20 +23,15 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jaxmobman import folder_lock
 from jaxmobman._util import atomic_write, format_rate
 from jaxmobman.closed_loop import _rollout, _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
 from jaxmobman.control import Gains, PaperController
 from jaxmobman.controllers import Controller, check_controller, constraint_names, controller_record
 from jaxmobman.metrics import Metrics, format_summary, scenario_metrics, summarize
-from jaxmobman.plant import KinematicPlant
+from jaxmobman.plants import MJX_MAX_PER_DEVICE, make_plant
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
-
-TIERS = ("kinematic", "mjx", "mujoco")
-
-
-#: Most scenarios one MJX call takes per device (MJX on CPU stalled at 768 and more in one call).
-MJX_MAX_PER_DEVICE = 512
 
 
 def tier_chunking(tier: str, chunk_size: int) -> tuple[int, list | None]:
@@ -48,17 +43,6 @@ def tier_chunking(tier: str, chunk_size: int) -> tuple[int, list | None]:
     if tier == "mjx":
         size = min(size, MJX_MAX_PER_DEVICE * jax.local_device_count())
     return size, (jax.local_devices()[:1] if tier == "mujoco" else None)
-
-
-def make_plant(tier: str, robot: Robot | None = None):
-    """The plant of a tier name: ``kinematic``, ``mjx`` or ``mujoco`` (the physical model of ``robot``)."""
-    if tier == "kinematic":
-        return KinematicPlant()
-    if tier in ("mjx", "mujoco"):
-        from jaxmobman.mjx_plant import make_physical_plant
-
-        return make_physical_plant(tier, robot)
-    raise ValueError(f"tier = {tier!r}: expected one of {TIERS}")
 
 
 @dataclass
@@ -77,6 +61,10 @@ class SweepConfig:
         d = asdict(self)
         d["generator"] = asdict(self.generator)
         return d
+
+
+#: The lock a whole sweep holds on its ``--out`` (parts hold ``.sweep-part-I-of-P.lock``).
+LOCK_NAME = ".sweep.lock"
 
 
 def _digest(obj) -> str:
@@ -143,9 +131,24 @@ def run_sweep(
     index, count = part
     if not (isinstance(count, int) and count >= 1 and isinstance(index, int) and 0 <= index < count):
         raise ValueError(f"part = {part!r}: expected (index, count) with 0 <= index < count")
+    out = Path(out)
+    lock = out / (LOCK_NAME if count == 1 else f".sweep-part-{index}-of-{count}.lock")
+    with folder_lock.hold(lock, {"part": f"{index}/{count}"}, log=log):
+        # A whole sweep and the parts of one do not share a folder at once either.
+        others = [(p, h) for p, h in folder_lock.live_locks(out, ".sweep*.lock") if p != lock]
+        if others:
+            path, holder = others[0]
+            raise folder_lock.FolderLockError(
+                f"{out}: another sweep is writing here ({folder_lock.describe(holder)}, lock {path.name}); "
+                "parts of one sweep share a folder, a whole sweep has it alone"
+            )
+        return _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part, controller)
+
+
+def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part, controller):
+    index, count = part
     gains = Gains() if gains is None else gains
     robot = Robot() if robot is None else robot
-    out = Path(out)
     plant = make_plant(config.tier, robot)
     controller = PaperController() if controller is None else controller
     check_controller(controller)
@@ -161,6 +164,14 @@ def run_sweep(
     run_id = _digest(manifest)
     chunks_dir = out / "chunks"
     manifest_path = chunks_dir / "manifest.json"
+    if resume and not chunks_dir.exists() and (out / "summary.json").exists():
+        try:
+            summary, _ = load_sweep(out)
+        except ValueError:
+            summary = None
+        if summary is not None and summary.get("run_id") == run_id:
+            log(f"{out}: this sweep is already complete (run {run_id}); nothing to resume")
+            return summary
     if chunks_dir.exists():
         previous = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
         if not resume and count == 1:
@@ -202,7 +213,7 @@ def run_sweep(
             t_steady = now
         else:
             steps_steady += (stop - start) * horizon
-        arrays = {k: v for k, v in result._asdict().items()}
+        arrays = {**result._asdict(), "run_id": np.asarray(run_id)}
         atomic_write(chunks_dir / _chunk_name(start, stop), lambda f, a=arrays: np.savez(f, **a))
         steps_done += (stop - start) * horizon
         if bar is not None:
@@ -222,9 +233,16 @@ def run_sweep(
         log(f"part {index}/{count} done; {len(missing)} of {len(spans)} chunks still to come from the other parts")
         return None
     parts = [dict(np.load(chunks_dir / _chunk_name(a, b))) for a, b in spans]
+    for (a, b), chunk in zip(spans, parts):
+        if str(chunk.get("run_id", "")) != run_id:
+            raise ValueError(
+                f"{chunks_dir / _chunk_name(a, b)} belongs to run {chunk.get('run_id')}, not {run_id}; "
+                "rerun without --resume to start over"
+            )
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in Metrics._fields}
     summary = summarize(metrics, constraint_names(controller))
     summary.update(
+        run_id=run_id,
         seed=config.seed,
         tier=config.tier,
         controller=controller_record(controller),
@@ -243,7 +261,10 @@ def run_sweep(
         devices=len(devices) if devices else jax.local_device_count(),
         version=_version(),
     )
-    atomic_write(out / "metrics.npz", lambda f: np.savez(f, scenario=np.arange(config.n), **metrics))
+    # metrics.npz first, summary.json last: the summary commits the pair, and both carry the run id
+    # (load_sweep refuses a pair from two runs, as a kill between the two renames would leave).
+    arrays = {"scenario": np.arange(config.n), "run_id": np.asarray(run_id), **metrics}
+    atomic_write(out / "metrics.npz", lambda f: np.savez(f, **arrays))
     atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     if count == 1:
         shutil.rmtree(chunks_dir)
@@ -260,8 +281,11 @@ def finished_or_run(
     """The summary of the sweep folder ``out``: read when it holds a finished sweep of ``config.n``
     scenarios, else run (resuming its chunks). Studies made of many sweeps resume cell by cell."""
     summary_path = Path(out) / "summary.json"
-    if summary_path.exists():
-        summary = json.loads(summary_path.read_text())
+    if summary_path.exists() and (Path(out) / "metrics.npz").exists():
+        try:
+            summary, _ = load_sweep(out)
+        except ValueError:
+            summary = {}
         if summary.get("n") == config.n:
             return summary
     return run_sweep(
@@ -293,6 +317,12 @@ def load_sweep(path: str | Path) -> tuple[dict, dict]:
     summary = json.loads((path / "summary.json").read_text())
     with np.load(path / "metrics.npz") as data:
         metrics = {k: data[k] for k in data.files}
+    ids = summary.get("run_id"), str(metrics.pop("run_id", ""))
+    if ids[0] is not None and ids[1] and ids[0] != ids[1]:
+        raise ValueError(
+            f"{path}: summary.json (run {ids[0]}) and metrics.npz (run {ids[1]}) are from different sweeps; "
+            "run the sweep again"
+        )
     return summary, metrics
 
 

@@ -59,7 +59,7 @@ from jaxmobman.closed_loop import Trajectory, _rollout, map_chunks
 from jaxmobman.control import Gains, PaperController
 from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.metrics import scenario_metrics, summarize
-from jaxmobman.plant import KinematicPlant
+from jaxmobman.plants import KinematicPlant
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
 

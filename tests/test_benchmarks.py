@@ -31,9 +31,8 @@ def test_numpy_baselines_match_jaxmobman_in_float64(x64, key, form):
 def installed(tmp_path_factory):
     """The package as a wheel installs it (not editable): built from this tree, installed into a
     folder of its own, imported from there (``PYTHONPATH``) in a process started outside the tree."""
-    import subprocess
-
     import shutil
+    import subprocess
 
     tmp = tmp_path_factory.mktemp("wheel")
     source = tmp / "source"  # a copy, so the build leaves nothing in this tree

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman.closed_loop import map_chunks
+from jaxmobman.closed_loop import _rollout_jit, map_chunks
 from jaxmobman.metrics import scenario_metrics, summarize, wilson_interval
 
 PLANT, CTRL = jm.KinematicPlant(), jm.PaperController()
@@ -28,9 +28,9 @@ def test_rollout_does_not_recompile_for_new_values():
     robot, gains = jm.Robot(), jm.Gains()
     a, b = small_batch(2)[0], small_batch(2, seed=5)[1]
     jm.rollout(PLANT, CTRL, robot, gains, a)
-    before = jm.rollout._cache_size()
+    before = _rollout_jit._cache_size()
     jm.rollout(PLANT, CTRL, robot, gains.replace(W=(3.0, 3.0)), b)
-    assert jm.rollout._cache_size() == before
+    assert _rollout_jit._cache_size() == before
 
 
 def test_batch_rollout_equals_single_rollouts():

@@ -11,7 +11,7 @@ import pytest
 import jaxmobman as jm
 from jaxmobman.cli import main as cli_main
 from jaxmobman.closed_loop import _rollout, batch_rollout
-from jaxmobman.mjx_plant import MJXPlant, MujocoPlant
+from jaxmobman.plants import MJXPlant, MujocoPlant
 from jaxmobman.scenario import GeneratorConfig, random_scenarios
 from jaxmobman.sim_to_sim import compare_tiers, platform_slip
 from jaxmobman.sweep import sweep_function

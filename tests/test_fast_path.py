@@ -1,6 +1,5 @@
 """The fast (scalar-unrolled) controller against the matrix reference, and bitwise reproducibility."""
 
-import json
 import os
 import subprocess
 import sys
@@ -16,6 +15,7 @@ from jaxmobman.control import ReferenceController
 from jaxmobman.kinematics import arm_terms, jbar_columns, weighted_pinv_rows
 from jaxmobman.potentials import PotentialParams, arm_manipulability, potential_terms, potentials
 from jaxmobman.scenario import GeneratorConfig
+from jaxmobman.sweep import load_sweep
 
 PLANT = jm.KinematicPlant()
 
@@ -80,9 +80,7 @@ def _sweep(tmp_path, name, devices, chunk):
     cmd = [sys.executable, "-m", "jaxmobman.cli", "sweep", "--n", "40", "--horizon", "400", "--seed", "5"]
     cmd += ["--chunk-size", str(chunk), "--out", str(out), "--no-progress"]
     subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=600)
-    summary = json.loads((out / "summary.json").read_text())
-    with np.load(out / "metrics.npz") as data:
-        return summary, {k: data[k] for k in data.files}
+    return load_sweep(out)  # (summary, metrics), the pair checked to be of one run
 
 
 def test_results_are_bitwise_independent_of_device_count_and_chunk_size(tmp_path):

@@ -7,7 +7,7 @@ import pytest
 from mujoco import mjx
 
 import jaxmobman as jm
-from jaxmobman.mjx_plant import robot_mjcf
+from jaxmobman.plants.mjcf import robot_mjcf
 
 
 def _yaw(quat):

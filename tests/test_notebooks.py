@@ -15,7 +15,7 @@ SMALL = {
         "JAXMOBMAN_NB_FACTORIAL_N": "8",
         "JAXMOBMAN_NB_FILLS": "0.5,1.0",
         "JAXMOBMAN_NB_AGGRESSIVENESS": "0.8",
-        "JAXMOBMAN_NB_HARD_N": "8",
+        "JAXMOBMAN_NB_HARD_N": "0",  # the hard fields: the same sweeps on other generators (compiles only)
         "JAXMOBMAN_NB_MUJOCO_N": "4",
         "JAXMOBMAN_NB_CONTROLLERS": "paper,qp",
     },

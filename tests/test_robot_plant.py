@@ -5,7 +5,7 @@ import pytest
 from jax.test_util import check_grads
 
 import jaxmobman as jm
-from jaxmobman.plant import u_to_actuators, unicycle_step
+from jaxmobman.plants.kinematic import u_to_actuators, unicycle_step
 
 
 @pytest.mark.parametrize(
@@ -67,7 +67,7 @@ def test_plant_respects_actuator_peak_acceleration(x64):
     robot, plant = jm.Robot(), jm.KinematicPlant(substeps=10)
     state = plant.init(robot, jnp.zeros(7))
     state, out = plant.step(robot, state, robot.u_max, 0.01)
-    from jaxmobman.plant import actuator_ratings
+    from jaxmobman.plants import actuator_ratings
 
     _, accel = actuator_ratings(robot)
     assert np.all(np.abs(np.asarray(state.speed)) <= 2.0 * np.asarray(accel) * 0.01 + 1e-9)

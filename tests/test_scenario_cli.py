@@ -62,7 +62,7 @@ def _good(n=2, t=20, k=3):
         (lambda a: a.update(joystick=np.zeros((2, 20, 3), np.float32)), r"joystick has shape \(2, 20, 3\)"),
         (lambda a: a["joystick"].__setitem__((1, 4, 0), np.nan), r"joystick\[1, 4, 0\] = nan"),
         (lambda a: a["obstacles"].__setitem__((1, 2, 1), np.inf), r"obstacles\[1, 2, 1\] = inf"),
-        (lambda a: a.update(dt=np.float64(0.0)), r"dt = 0\.0: expected a positive"),
+        (lambda a: a.update(dt=np.float64(0.0)), r"dt = 0: expected a control period"),
         (lambda a: a["q0"].__setitem__((1, 1), 3.0), r"q0\[1, 1\] = 3 rad is outside the joint limits"),
         (lambda a: a["obstacles"].__setitem__((1, 0), [0.1, 0.0]), r"scenario 1 starts in collision"),
         (lambda a: a.update(q0=np.zeros((2, 6), np.float32)), r"q0 has shape \(2, 6\)"),

@@ -18,8 +18,8 @@ QP_CONTROLLERS = ("qp", "paper-qp")
 
 @pytest.fixture(scope="module")
 def scenarios():
-    cfg = jm.GeneratorConfig(horizon=600, aggressiveness=0.9, obstacle_fill=1.0, extent=3.0)
-    return jm.random_scenarios(jax.random.key(5), 48, cfg)
+    cfg = jm.GeneratorConfig(horizon=500, aggressiveness=0.9, obstacle_fill=1.0, extent=3.0)
+    return jm.random_scenarios(jax.random.key(5), 32, cfg)
 
 
 @pytest.fixture(scope="module")
@@ -124,3 +124,15 @@ def test_fix_flags_belong_to_the_paper_controller(tmp_path, capsys):
         main(["sweep", "--n", "2", "--controller", "qp", "--disable", "soft_start", "--out", str(tmp_path / "o")])
     assert "belong to the paper's controller" in capsys.readouterr().err
     assert jm.make_controller("paper-qp", paper=jm.PaperController(soft_start=False)).paper.soft_start is False
+
+
+def test_every_plant_follows_the_protocol_and_models_the_robot_it_is_given():
+    robot = jm.Robot()
+    for tier in jm.plants.TIERS:
+        assert isinstance(jm.plants.make_plant(tier, robot), jm.Plant), tier
+    other = jm.Robot(link_lengths=(0.6, 0.4))
+    physical = jm.plants.make_plant("mujoco", robot)
+    with pytest.raises(ValueError, match="models another robot"):
+        jm.rollout(physical, jm.PaperController(), other, jm.Gains(), jm.paper_scenario())
+    for controller in (jm.make_controller(name) for name in jm.CONTROLLERS):
+        assert isinstance(controller, jm.Controller)

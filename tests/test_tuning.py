@@ -22,6 +22,7 @@ def _batch(key, n, horizon, **kw):
     return jm.random_scenarios(key, n, GeneratorConfig(horizon=horizon, **kw))
 
 
+@pytest.mark.slow
 def test_check_grads_of_the_loss_on_short_rollouts(x64, key):
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 3, 40)
@@ -31,7 +32,7 @@ def test_check_grads_of_the_loss_on_short_rollouts(x64, key):
     )
 
 
-@pytest.mark.slow  # 2000 float64 steps; the default suite checks gradients on short rollouts
+@pytest.mark.slow  # 2000 float64 steps; the default suite checks the controller step's gradients (test_control.py)
 def test_autodiff_matches_finite_differences_over_a_full_length_rollout(x64):
     robot, base = jm.Robot(), jm.Gains()
     # One 20 s scenario (2000 steps), operator active, obstacles far: no switch of the active
@@ -95,6 +96,7 @@ def test_no_nan_gradient_at_singular_or_touching_states():
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grad))
 
 
+@pytest.mark.slow
 def test_train_step_compiles_once(key):
     robot, base = jm.Robot(), jm.Gains()
     problem = tu.Problem(loss=tu.LossConfig(w_speed=0.5))  # a problem no other test compiles
@@ -107,11 +109,11 @@ def test_train_step_compiles_once(key):
     assert tu.loss_and_grad._cache_size() == size
 
 
-# Gradient tuning end to end also runs in test_cli_tune_writes_gains_history_and_held_out_summaries;
-# the default suite keeps the cheapest method, the others run with the slow cases.
-@pytest.mark.parametrize(
-    "method", [pytest.param("grad", marks=pytest.mark.slow), pytest.param("cmaes", marks=pytest.mark.slow), "random"]
-)
+# Tuning end to end (files, resume, held-out) runs in the default suite through
+# test_cli_tune_writes_gains_history_and_held_out_summaries; that each method lowers the held-out
+# loss is checked with the slow cases.
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["grad", "cmaes", "random"])
 def test_tuning_lowers_the_held_out_loss(tmp_path, method):
     config = tu.TuneConfig(
         method=method, iterations=12, batch_size=16, n_train=32, n_val=32, horizon=300, validate_every=4, popsize=4
@@ -189,7 +191,7 @@ def test_tune_config_errors_name_the_field():
     assert dataclasses.replace(tu.TuneConfig(), parameters=("W",)).parameters == ("W",)
 
 
-@pytest.mark.parametrize("method", ["grad", "cmaes"])
+@pytest.mark.parametrize("method", ["grad", pytest.param("cmaes", marks=pytest.mark.slow)])
 def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method):
     config = tu.TuneConfig(
         method=method, iterations=6, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=2, popsize=4

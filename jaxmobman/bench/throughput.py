@@ -189,7 +189,7 @@ def run(
     log(f"jaxmobman bench: N = {n}, T = {horizon}, float32, chunks of {chunk}")
     import jaxmobman as jm
 
-    jax_result = measure_jax(n, horizon, chunk, repeats)
+    jax_result = measure_jax(n, horizon, chunk, repeats, one_device=not quick)
     log(f"  JAX done ({jax_result['devices']} devices)")
     # The NumPy baselines are the 2006 form's arithmetic: time JAX on that form too, side by side.
     jax_2006 = measure_jax(n, horizon, chunk, repeats, jm.PaperController.original(), one_device=not quick)
@@ -211,15 +211,15 @@ def run(
         "horizon": horizon,
         "dtype": "float32",
         "env_steps_per_s": fast,
-        "env_steps_per_s_one_device": jax_result["one_device"]["env_steps_per_s"],
+        "env_steps_per_s_one_device": jax_result.get("one_device", {}).get("env_steps_per_s"),
         "compile_s": jax_result["all_devices"]["compile_s"],
-        "compile_s_one_device": jax_result["one_device"]["compile_s"],
+        "compile_s_one_device": jax_result.get("one_device", {}).get("compile_s"),
         "devices": jax_result["devices"],
         "chunk_size": jax_result["chunk_size"],
         **np_result,
         "numpy_horizon": numpy_horizon,
         "controllers": {
-            "paper": {**jax_result["all_devices"], "one_device": jax_result["one_device"], "ratio_vs_paper": 1.0},
+            "paper": {**jax_result["all_devices"], "one_device": jax_result.get("one_device"), "ratio_vs_paper": 1.0},
             "paper-2006": {
                 **jax_2006["all_devices"],
                 "one_device": jax_2006.get("one_device"),
@@ -234,7 +234,7 @@ def run(
         "ratio_vs_numpy": same / np_result["numpy_env_steps_per_s"],
         "ratio_vs_numpy_matrix": same / np_result["numpy_matrix_env_steps_per_s"],
         "ratio_vs_python_loop": same / np_result["python_loop_env_steps_per_s"],
-        "ratio_devices": fast / jax_result["one_device"]["env_steps_per_s"],
+        "ratio_devices": fast / jax_result["one_device"]["env_steps_per_s"] if "one_device" in jax_result else None,
         "numpy_agreement_float32": check,
         **mem,
         "machine": _machine(),
@@ -247,13 +247,10 @@ def run(
 
 def format_record(r: dict) -> str:
     same = r["controllers"]["paper-2006"]["env_steps_per_s"]
+    one = r["env_steps_per_s_one_device"]  # None in a --quick run
     rows = [
         ("jaxmobman (default), all devices", r["env_steps_per_s"], r["env_steps_per_s"] / same),
-        (
-            "jaxmobman (default), one device",
-            r["env_steps_per_s_one_device"],
-            r["env_steps_per_s_one_device"] / same,
-        ),
+        *([("jaxmobman (default), one device", one, one / same)] if one else []),
         ("jaxmobman 2006 form, all devices", same, 1.0),
         ("NumPy scalar-unrolled (2006)", r["numpy_env_steps_per_s"], 1 / r["ratio_vs_numpy"]),
         ("NumPy matrix form (2006)", r["numpy_matrix_env_steps_per_s"], 1 / r["ratio_vs_numpy_matrix"]),
@@ -264,15 +261,16 @@ def format_record(r: dict) -> str:
     lines.append(
         f"jaxmobman 2006 form / NumPy unrolled = {r['ratio_vs_numpy']:.1f}x, / NumPy matrix = "
         f"{r['ratio_vs_numpy_matrix']:.1f}x, / Python loop = {r['ratio_vs_python_loop']:.0f}x (same arithmetic); "
-        f"default / 2006 form = {r['ratio_default_vs_2006']:.2f}x; "
-        f"{r['devices']} devices = {r['ratio_devices']:.2f}x one"
+        f"default / 2006 form = {r['ratio_default_vs_2006']:.2f}x"
+        + (f"; {r['devices']} devices = {r['ratio_devices']:.2f}x one" if r["ratio_devices"] else "")
     )
     lines.append(
         f"{'controller (sweep program, every device)':<42}{'control steps/s':>16}{'vs paper':>10}{'compile':>9}"
     )
     for name, c in r["controllers"].items():
         lines.append(f"{name:<42}{c['env_steps_per_s']:>16,.0f}{c['ratio_vs_paper']:>9.2f}x{c['compile_s']:>8.1f}s")
-    lines.append(f"compile {r['compile_s']:.2f} s ({r['compile_s_one_device']:.2f} s on one device), not in the rates")
+    on_one = f" ({r['compile_s_one_device']:.2f} s on one device)" if r["compile_s_one_device"] else ""
+    lines.append(f"compile {r['compile_s']:.2f} s{on_one}, not in the rates")
     a = r["numpy_agreement_float32"]
     lines.append(f"NumPy vs JAX, float32, {a['scenarios']} x {a['steps']} steps: max |dq| = {a['max_abs_q_diff']:.2e}")
     if r.get("peak_rss_mb") is not None:

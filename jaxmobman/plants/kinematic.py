@@ -31,6 +31,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxmobman.plants.protocol import PlantOutput
 from jaxmobman.robot import Robot
 
 
@@ -40,13 +41,6 @@ class PlantState(NamedTuple):
     q: jax.Array  # (7,) configuration [qb1, qb2, x, y, theta, phi_r, phi_l]
     speed: jax.Array  # (4,) actuator speeds [qb1_dot, qb2_dot, phi_r_dot, phi_l_dot] [rad/s]
     integral: jax.Array  # (4,) PI integrators [rad]
-
-
-class PlantOutput(NamedTuple):
-    """What a plant step reports besides its new state."""
-
-    u_applied: jax.Array  # (4,) [qb1_dot, qb2_dot, v, omega] realised at the end of the step
-    saturated: jax.Array  # () bool, an actuator hit its torque (peak acceleration) limit
 
 
 def actuator_ratings(robot: Robot) -> tuple[jax.Array, jax.Array]:

@@ -1,0 +1,69 @@
+"""The dynamics tier on MJX: the physical model stepped inside the rollout's scan."""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import cached_property
+
+import jax
+import jax.numpy as jnp
+
+from jaxmobman.plants.kinematic import u_to_actuators
+from jaxmobman.plants.physical import PhysicsState, _mjx, _PhysicalPlant
+from jaxmobman.plants.protocol import PlantOutput
+from jaxmobman.robot import Robot
+
+
+@dataclasses.dataclass(frozen=True)
+class MJXPlant(_PhysicalPlant):
+    """Dynamics tier on MJX: the physics substeps of a control period run in a ``lax.scan``.
+
+    Jittable, vmappable and differentiable (gradients flow through the physics into the gains; see
+    the README on which gradients are useful). On CPU keep at most 512 scenarios per device and
+    call (MJX stalled at 768 and more in one call on this machine); the sweep caps its chunks so.
+    """
+
+    name: str = "mjx"
+
+    def __post_init__(self):
+        super().__post_init__()
+        _ = self.mjx_model  # put the model now, outside any trace
+
+    @cached_property
+    def mjx_model(self):
+        """The MJX model (``mjx.Model``)."""
+        mjx = _mjx()
+
+        with jax.numpy_rank_promotion("allow"):
+            return mjx.put_model(self.mj_model)
+
+    def step(self, robot: Robot, state: PhysicsState, u: jax.Array, dt: float) -> tuple[PhysicsState, PlantOutput]:
+        """Hold the servo references of ``u`` (4,) for one control period ``dt`` [s]. The plant's own
+        robot maps u to the actuators, as it built the physics (``robot`` is not read)."""
+        del robot
+        mjx = _mjx()
+
+        n = self.substeps(dt)
+        model = self.mjx_model
+        limits = jnp.asarray(self.torque_limits, state.qpos.dtype)
+        with jax.numpy_rank_promotion("allow"):  # MJX relies on implicit rank promotion
+            data = mjx.make_data(model)
+            cast = lambda x, like: x.astype(like.dtype)  # noqa: E731
+            data = data.replace(
+                qpos=cast(state.qpos, data.qpos),
+                qvel=cast(state.qvel, data.qvel),
+                qacc_warmstart=cast(state.warmstart, data.qacc_warmstart),
+                ctrl=cast(u_to_actuators(self.robot, u), data.ctrl),
+            )
+
+            def substep(carry, _):
+                data, ratio = carry
+                data = mjx.step(model, data)
+                ratio = jnp.maximum(ratio, jnp.max(jnp.abs(data.actuator_force) / limits))
+                return (data, ratio), None
+
+            (data, ratio), _ = jax.lax.scan(substep, (data, jnp.zeros((), limits.dtype)), None, length=n)
+        dtype = state.qpos.dtype
+        return self._finish(
+            state, data.qpos.astype(dtype), data.qvel.astype(dtype), data.qacc_warmstart.astype(dtype), ratio
+        )
