@@ -210,6 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--record-dir", default="runs/teleop", help="where recordings go (default runs/teleop)")
     tp.add_argument("--max-sessions", type=_positive_int("--max-sessions"), default=4, help="robots at once (4)")
     tp.add_argument(
+        "--max-recordings", type=_positive_int("--max-recordings"), default=100, help="recordings this run writes (100)"
+    )
+    tp.add_argument(
+        "--max-record-mb", type=_positive_int("--max-record-mb"), default=1024, help="MB of recordings at most (1024)"
+    )
+    tp.add_argument(
         "--allow-origin",
         action="append",
         default=[],
@@ -491,6 +497,8 @@ def _teleop(parser, args) -> int:
         max_sessions=args.max_sessions,
         origin_policy=policy,
         controller=_make_controller(parser, args),
+        max_recordings=args.max_recordings,
+        max_record_bytes=args.max_record_mb << 20,
     )
     try:
         serve(server, args.host, args.port)

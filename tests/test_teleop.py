@@ -187,11 +187,12 @@ def test_a_recorded_session_replays_to_the_same_path(running):
 
     recorded = _run(main())
     assert recorded["steps"] > 100
-    scenario = load_scenarios(recorded["path"])
+    path = running.server.record_dir / recorded["path"]  # named relative to the record folder
+    scenario = load_scenarios(path)
     assert scenario.batch_size == 1 and scenario.horizon == recorded["steps"]
     mission = int(np.asarray(jm.paper_scenario().obstacle_mask).sum())
     assert int(np.asarray(scenario.obstacle_mask).sum()) == mission + 1  # the mission's and the one added
-    with np.load(recorded["path"]) as data:
+    with np.load(path) as data:
         live_q, live_xi = data["live_q"][0], data["live_xi"][0]
     traj = jm.rollout(jm.KinematicPlant(), jm.PaperController(), jm.Robot(), jm.Gains(), scenario[0])
     # The live loop and the replay run the same step on the same set-points: the same path.

@@ -112,9 +112,10 @@ def test_drive_record_and_replay_in_a_browser(tmp_path):
         finally:
             browser.close()
 
-    scenario = load_scenarios(recorded["path"])
+    path = tmp_path / recorded["path"]  # named relative to the record folder
+    scenario = load_scenarios(path)
     assert scenario.horizon == recorded["steps"] > 200
-    with np.load(recorded["path"]) as data:
+    with np.load(path) as data:
         live_xi = data["live_xi"][0]
     traj = jm.rollout(jm.KinematicPlant(), jm.PaperController(), jm.Robot(), jm.Gains(), scenario[0])
     np.testing.assert_allclose(np.asarray(traj.xi), live_xi, atol=1e-5)

@@ -42,5 +42,7 @@ class JointLimitConstraint:
         q, limits = ctx.q[j], robot.joint_limits[j]
         lo = -robot.u_max[j] * approach_ramp(q - limits[0], gains.joint_stop, gains.joint_margin_on)
         hi = robot.u_max[j] * approach_ramp(limits[1] - q, gains.joint_stop, gains.joint_margin_on)
-        lower, upper = -robot.u_max, robot.u_max
-        return Bounds(lower.at[j].set(lo), upper.at[j].set(hi))
+        u_max = robot.u_max
+        lower = [lo if i == j else -u_max[i] for i in range(4)]
+        upper = [hi if i == j else u_max[i] for i in range(4)]
+        return Bounds(jnp.stack(jnp.broadcast_arrays(*lower)), jnp.stack(jnp.broadcast_arrays(*upper)))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import itertools
+import secrets
 import time
 from importlib import resources
 from pathlib import Path
@@ -28,7 +29,7 @@ import numpy as np
 
 from jaxmobman.teleop import protocol
 from jaxmobman.teleop.origin import SECURITY_HEADERS, OriginPolicy
-from jaxmobman.teleop.session import MAX_OBSTACLES, LiveSession
+from jaxmobman.teleop.session import MAX_OBSTACLES, LiveSession, write_recording
 
 _STATIC = {"app.js": "application/javascript", "style.css": "text/css", "index.html": "text/html"}
 
@@ -41,7 +42,10 @@ class TeleopServer:
       tier: its name, for the page.
       scenario: initial configuration and obstacles of every session (paper mission when None).
       robot, gains: defaults when None.
-      record_dir: where recordings are written (``session-<id>-<n>.npz``).
+      record_dir: where recordings are written (``session-<run>-<id>-<n>.npz``, ``<run>`` this
+        server's run id: a restarted server never overwrites an earlier one's files).
+      max_recordings, max_record_bytes: how many recordings, and how many bytes of them, this
+        server writes at most; beyond, ``record start`` gets an ``error`` saying so.
       max_sessions: simultaneous robots; one more connection is refused.
       state_every: control steps between state messages.
       origin_policy: which ``Host`` and ``Origin`` headers are accepted
@@ -63,6 +67,8 @@ class TeleopServer:
         origin_policy: OriginPolicy | None = None,
         log=print,
         controller=None,
+        max_recordings: int = 100,
+        max_record_bytes: int = 1 << 30,
     ):
         if not (isinstance(max_sessions, int) and max_sessions >= 1):
             raise ValueError(f"max_sessions = {max_sessions!r}: expected an integer >= 1")
@@ -76,6 +82,12 @@ class TeleopServer:
         self.resync_periods = resync_periods
         self.origin_policy = OriginPolicy() if origin_policy is None else origin_policy
         self.controller = controller
+        for name, value in (("max_recordings", max_recordings), ("max_record_bytes", max_record_bytes)):
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name} = {value!r}: expected an integer >= 1")
+        self.max_recordings, self.max_record_bytes = max_recordings, max_record_bytes
+        self.run_id = time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
+        self.recorded_count, self.recorded_bytes = 0, 0
         self.refused_origin = 0
         self.log = log
         self.sessions: dict[int, LiveSession] = {}
@@ -227,6 +239,8 @@ class TeleopServer:
         elif msg.type == "pause":
             control["paused"] = f["paused"]
         elif msg.type == "reset":
+            if session.recording is not None:  # a reset ends the recording: it is saved, not lost
+                error = await self._stop_recording(sid, session, ws)
             session.reset()
             self.missed[sid] = 0
         elif msg.type == "add_obstacle":
@@ -235,7 +249,7 @@ class TeleopServer:
             error = session.remove_obstacle(f.get("x"), f.get("y"), f.get("index"))
         elif msg.type == "record":
             if f["action"] == "start":
-                error = session.start_recording()
+                error = self._recording_limit() or session.start_recording()
                 if error is None:
                     await ws.send_str(protocol.encode("recording"))
             else:
@@ -243,14 +257,40 @@ class TeleopServer:
         if error is not None:
             await self._reply_error(ws, error, msg.type)
 
+    def _recording_limit(self) -> str | None:
+        if self.recorded_count >= self.max_recordings:
+            return f"record: this server has written its {self.max_recordings} recordings (--max-recordings)"
+        if self.recorded_bytes >= self.max_record_bytes:
+            mb = self.max_record_bytes / 2**20
+            return f"record: this server has written {mb:.0f} MB of recordings, its limit (--max-record-mb)"
+        return None
+
+    def recording_path(self, sid: int) -> Path:
+        """A new file in the record folder, named with this server's run id; never an existing one."""
+        while True:
+            path = self.record_dir / f"session-{self.run_id}-{sid}-{next(self._recordings)}.npz"
+            if not path.exists():
+                return path
+
     async def _stop_recording(self, sid: int, session: LiveSession, ws) -> str | None:
+        """End the session's recording and write it off the event loop (a thread): the control loops
+        of every session go on meanwhile. The ``recorded`` message names the file relative to the
+        record folder."""
+        rec, error = session.detach_recording()
+        if error is not None:
+            return error
         self.record_dir.mkdir(parents=True, exist_ok=True)
-        path = self.record_dir / f"session-{sid}-{next(self._recordings)}.npz"
-        saved, steps, error = session.stop_recording(path)
-        if error is None:
-            self.log(f"teleop: session {sid} recorded {steps} steps to {saved}")
-            await ws.send_str(protocol.encode("recorded", path=str(saved), steps=steps))
-        return error
+        path = self.recording_path(sid)
+        try:
+            saved, steps = await asyncio.to_thread(write_recording, rec, path, session.dt)
+        except OSError as exc:
+            return f"record: could not write {path.name} ({exc.strerror or exc})"
+        self.recorded_count += 1
+        self.recorded_bytes += saved.stat().st_size
+        name = str(saved.relative_to(self.record_dir))
+        self.log(f"teleop: session {sid} recorded {steps} steps to {saved}")
+        await ws.send_str(protocol.encode("recorded", path=name, steps=steps))
+        return None
 
     async def _control_loop(self, sid: int, session: LiveSession, ws, control: dict) -> None:
         loop = asyncio.get_running_loop()

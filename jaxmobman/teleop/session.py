@@ -243,22 +243,35 @@ class LiveSession:
     def stop_recording(self, path: str | Path) -> tuple[Path | None, int, str | None]:
         """Write the recording as a one-scenario file (the format of
         :func:`~jaxmobman.scenario.save_scenarios`); returns (path, steps, error)."""
+        rec, error = self.detach_recording()
+        if error is not None:
+            return None, 0 if rec is None else len(rec["joystick"]), error
+        path, steps = write_recording(rec, path, self.dt)
+        return path, steps, None
+
+    def detach_recording(self) -> tuple[dict | None, str | None]:
+        """End the recording and hand it over (to be written by :func:`write_recording`, which may
+        run in another thread: the session no longer touches it); ``(recording, error)``."""
         rec = self.recording
         if rec is None:
-            return None, 0, "record: not recording"
+            return None, "record: not recording"
         self.recording = None
-        steps = len(rec["joystick"])
-        if steps < 2:
-            return None, steps, "record: nothing recorded (fewer than 2 control steps)"
-        scenario = Scenario(
-            joystick=jnp.asarray(np.stack(rec["joystick"])[None]),
-            obstacles=jnp.asarray(rec["obstacles"][None]),
-            obstacle_mask=jnp.asarray(rec["mask"][None]),
-            q0=jnp.asarray(rec["q0"][None]),
-            dt=self.dt,
-        )
-        # The live trajectory travels with the file (extra arrays, ignored by load_scenarios), so a
-        # replay can be checked against it.
-        live = {"live_q": np.stack(rec["q"])[None], "live_xi": np.stack(rec["xi"])[None]}
-        path = save_scenarios(path, scenario, extra=live)
-        return path, steps, None
+        if len(rec["joystick"]) < 2:
+            return rec, "record: nothing recorded (fewer than 2 control steps)"
+        return rec, None
+
+
+def write_recording(rec: dict, path: str | Path, dt: float) -> tuple[Path, int]:
+    """Write a detached recording as a one-scenario file; returns ``(path, steps)``."""
+    steps = len(rec["joystick"])
+    scenario = Scenario(  # NumPy arrays: this may run off the event loop's thread
+        joystick=np.stack(rec["joystick"])[None],
+        obstacles=np.asarray(rec["obstacles"])[None],
+        obstacle_mask=np.asarray(rec["mask"])[None],
+        q0=np.asarray(rec["q0"])[None],
+        dt=dt,
+    )
+    # The live trajectory travels with the file (extra arrays, ignored by load_scenarios), so a
+    # replay can be checked against it.
+    live = {"live_q": np.stack(rec["q"])[None], "live_xi": np.stack(rec["xi"])[None]}
+    return save_scenarios(path, scenario, extra=live), steps
