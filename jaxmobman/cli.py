@@ -223,6 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="another web origin (scheme://host[:port]) whose pages may drive the robot; repeatable. By default "
         "only the server's own page, reached through a loopback name or --host, may connect",
     )
+    tp.add_argument(
+        "--token",
+        default=None,
+        help="require this token (?token=... in the URL, then a cookie) on every request; by default a fresh "
+        "one is made and printed when --host is not a loopback address",
+    )
+    tp.add_argument("--no-token", action="store_true", help="no token even beyond loopback (not recommended)")
     _controller_flags(tp)
     return parser
 
@@ -471,12 +478,35 @@ def _load_scenario_file(parser, flag: str, path: str, max_n: int | None = None):
         parser.error(f"{flag}: {exc}")
 
 
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def _teleop_token(parser, args) -> str | None:
+    """The live server's token: ``--token``, a fresh one when bound beyond loopback, none with
+    ``--no-token`` or on loopback."""
+    import secrets
+
+    if args.token is not None and args.no_token:
+        parser.error("--token and --no-token exclude each other")
+    if args.token is not None:
+        if len(args.token) < 16:
+            parser.error(f"--token: {len(args.token)} characters; expected at least 16")
+        return args.token
+    if args.no_token or args.host in LOOPBACK_HOSTS:
+        return None
+    return secrets.token_urlsafe(24)
+
+
 def _teleop(parser, args) -> int:
     gains = _load_gains(parser, args.gains)
     scenario = None if args.scenario is None else _load_scenario_file(parser, "--scenario", args.scenario, max_n=1)
     _check_writable(parser, args.record_dir)
-    if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"teleop: listening on {args.host}: anyone who can reach it can drive the robot", file=sys.stderr)
+    token = _teleop_token(parser, args)
+    if args.host not in LOOPBACK_HOSTS and token is None:
+        print(
+            f"teleop: listening on {args.host} with no token: anyone who can reach it can drive the robot",
+            file=sys.stderr,
+        )
     from jaxmobman.plants import make_plant
     from jaxmobman.robot import Robot
     from jaxmobman.teleop.origin import OriginPolicy
@@ -499,6 +529,7 @@ def _teleop(parser, args) -> int:
         controller=_make_controller(parser, args),
         max_recordings=args.max_recordings,
         max_record_bytes=args.max_record_mb << 20,
+        token=token,
     )
     try:
         serve(server, args.host, args.port)

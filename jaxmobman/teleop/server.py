@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import hmac
 import itertools
 import secrets
 import time
@@ -69,6 +70,7 @@ class TeleopServer:
         controller=None,
         max_recordings: int = 100,
         max_record_bytes: int = 1 << 30,
+        token: str | None = None,
     ):
         if not (isinstance(max_sessions, int) and max_sessions >= 1):
             raise ValueError(f"max_sessions = {max_sessions!r}: expected an integer >= 1")
@@ -88,6 +90,10 @@ class TeleopServer:
         self.max_recordings, self.max_record_bytes = max_recordings, max_record_bytes
         self.run_id = time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
         self.recorded_count, self.recorded_bytes = 0, 0
+        if token is not None and not (isinstance(token, str) and len(token) >= 16):
+            raise ValueError("token: expected a string of at least 16 characters (or None for no token)")
+        self.token = token
+        self.refused_token = 0
         self.refused_origin = 0
         self.log = log
         self.sessions: dict[int, LiveSession] = {}
@@ -114,6 +120,15 @@ class TeleopServer:
             if reason is not None:
                 self.refused_origin += 1
                 return web.Response(status=403, text=f"refused: {reason}\n", headers=SECURITY_HEADERS)
+            given_in_url = False
+            if self.token is not None:
+                given = request.query.get("token")
+                given_in_url = given is not None and hmac.compare_digest(given, self.token)
+                cookie = request.cookies.get(TOKEN_COOKIE)
+                if not (given_in_url or (cookie is not None and hmac.compare_digest(cookie, self.token))):
+                    self.refused_token += 1
+                    text = "refused: this server needs its token (open the URL it printed at start-up)\n"
+                    return web.Response(status=403, text=text, headers=SECURITY_HEADERS)
             try:
                 response = await handler(request)
             except web.HTTPException as exc:
@@ -121,6 +136,8 @@ class TeleopServer:
                 raise
             if not response.prepared:  # a WebSocket's headers went out with the handshake
                 response.headers.update(SECURITY_HEADERS)
+                if given_in_url:  # the page's own requests (assets, socket) carry it from now on
+                    response.set_cookie(TOKEN_COOKIE, self.token, httponly=True, samesite="Strict", path="/")
             return response
 
         app = web.Application(middlewares=[guard])
@@ -158,6 +175,7 @@ class TeleopServer:
                 "max_sessions": self.max_sessions,
                 "refused": self.refused,
                 "refused_origin": self.refused_origin,
+                "refused_token": self.refused_token,
             }
         )
 
@@ -330,6 +348,10 @@ class TeleopServer:
                 await asyncio.sleep(deadline - now)
 
 
+#: The cookie that carries the start-up token once the page was opened with ``?token=``.
+TOKEN_COOKIE = "jaxmobman_token"
+
+
 def serve(server: TeleopServer, host: str = "127.0.0.1", port: int = 8765, log=print) -> None:
     """Run ``server`` until interrupted (Ctrl-C). Its origin policy should name ``host``
     (``OriginPolicy(host, ...)``) when that is not a loopback address."""
@@ -344,5 +366,7 @@ def serve(server: TeleopServer, host: str = "127.0.0.1", port: int = 8765, log=p
     t0 = time.perf_counter()
     seconds = server.warm_up()
     log(f"teleop: live step compiled in {seconds:.1f} s ({time.perf_counter() - t0:.1f} s with set-up)")
-    log(f"teleop: open http://{host}:{port}/ (tier {server.tier}, up to {server.max_sessions} sessions, Ctrl-C stops)")
+    query = "" if server.token is None else f"?token={server.token}"
+    sessions = f"up to {server.max_sessions} sessions"
+    log(f"teleop: open http://{host}:{port}/{query} (tier {server.tier}, {sessions}, Ctrl-C stops)")
     web.run_app(server.app(), host=host, port=port, print=None, access_log=None)
