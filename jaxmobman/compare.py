@@ -68,11 +68,6 @@ def run_comparison(
     return rows
 
 
-def _rate(summary: dict, name: str, digits: int = 4) -> str:
-    lo, hi = summary[f"{name}_ci95"]
-    return f"{summary[f'{name}_rate']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
-
-
 #: The rates of the comparison table.
 TABLE_RATES = (
     "success",
@@ -103,7 +98,7 @@ def comparison_table(rows: list[dict], paired: dict[str, float] | None = None) -
         s = row["summary"]
         cells = [
             row["label"],
-            *(_rate(s, r) for r in TABLE_RATES),
+            *(ablation._rate(s, r) for r in TABLE_RATES),
             f"{1000 * s['tracking_rmse_mean']:.3f} / {1000 * s['tracking_rmse_p95']:.3f}",
             *([f"{1000 * paired[row['label']]:.3f}"] if paired else []),
             f"{s['speed_ratio_mean']:.3f}",

@@ -94,7 +94,8 @@ def hold(lock: Path, what: dict | None = None, log: Callable[[str], None] = prin
     try:
         yield me
     finally:
-        if read_holder(lock).get("pid") == me["pid"] and read_holder(lock).get("host") == me["host"]:
+        holder = read_holder(lock)
+        if (holder.get("pid"), holder.get("host")) == (me["pid"], me["host"]):
             lock.unlink(missing_ok=True)
 
 

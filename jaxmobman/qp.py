@@ -52,6 +52,14 @@ class BoxQPSolution(NamedTuple):
     residual: jax.Array  # () max |H u + g - y_lower + y_upper| at the end (scaled problem)
 
 
+def _interior_box(lo, hi):
+    """``(lo, hi, floor)`` of the box the iterations run in (scalars or arrays alike): widened to
+    :data:`MIN_WIDTH` about its centre where narrower, and the smallest distance to a bound the
+    iterations use (float rounding can put u exactly on a bound near convergence: 1/0)."""
+    mid, half = 0.5 * (lo + hi), jnp.maximum(0.5 * (hi - lo), 0.5 * MIN_WIDTH)
+    return mid - half, mid + half, 1e-6 * half
+
+
 def _ldl(h: list[list[jax.Array]]) -> tuple[list[list[jax.Array]], list[jax.Array]]:
     """LDLᵀ factors of a small SPD matrix given as rows of scalars: (L by rows, 1/D)."""
     n = len(h)
@@ -101,13 +109,8 @@ def solve_box_qp_rows(
     h = [[h[i][j] * scale for j in range(n)] for i in range(n)]
     g = [gi * scale for gi in g]
     box = (lo, hi)
+    lo, hi, floor = (list(x) for x in zip(*(_interior_box(a, b) for a, b in zip(lo, hi))))
     mid = [0.5 * (a + b) for a, b in zip(lo, hi)]
-    half = [jnp.maximum(0.5 * (b - a), 0.5 * MIN_WIDTH) for a, b in zip(lo, hi)]
-    lo = [m - w for m, w in zip(mid, half)]
-    hi = [m + w for m, w in zip(mid, half)]
-    # Smallest distance to a bound used in the iterations: float rounding can put u exactly on a
-    # bound near convergence, which would give 1/0.
-    floor = [1e-6 * w for w in half]
 
     def gradient(u):
         return [sum((h[i][j] * u[j] for j in range(n)), g[i]) for i in range(n)]
@@ -167,16 +170,13 @@ def _solve(h, g, lo, hi, iterations):
 
 def _solve_fwd(h, g, lo, hi, iterations):
     sol = _solve(h, g, lo, hi, iterations)
-    n = g.shape[-1]
     # The curvature of each bound's barrier at the last iterate, in the units of h (the solver
     # scaled the problem by 1 / max diag h).
     scale = jnp.maximum(jnp.max(jnp.diagonal(h)), 1e-30)
-    mid, half = 0.5 * (lo + hi), jnp.maximum(0.5 * (hi - lo), 0.5 * MIN_WIDTH)
-    zl = jnp.maximum(sol.u - (mid - half), 1e-6 * half)
-    zu = jnp.maximum((mid + half) - sol.u, 1e-6 * half)
-    d_lower, d_upper = scale * sol.y_lower / zl, scale * sol.y_upper / zu
-    del n
-    return sol, (h, sol.u, d_lower, d_upper)
+    inner_lo, inner_hi, floor = _interior_box(lo, hi)
+    zl = jnp.maximum(sol.u - inner_lo, floor)
+    zu = jnp.maximum(inner_hi - sol.u, floor)
+    return sol, (h, sol.u, scale * sol.y_lower / zl, scale * sol.y_upper / zu)
 
 
 def _solve_bwd(iterations, res, cotangent):

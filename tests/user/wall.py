@@ -11,6 +11,7 @@ import jax.numpy as jnp
 
 from jaxmobman.constraints import DEFAULT_CONSTRAINTS, Bounds
 from jaxmobman.controllers import WholeBodyQP
+from jaxmobman.setpoint import approach_ramp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,7 +28,7 @@ class WallConstraint:
     def damper(self, ctx):
         robot, gains = ctx.robot, ctx.gains
         v_max = robot.u_max[2]
-        ramp = jnp.clip((self.indicator(ctx) - gains.obstacle_stop) / (gains.obstacle_on - gains.obstacle_stop), 0, 1)
+        ramp = approach_ramp(self.indicator(ctx), gains.obstacle_stop, gains.obstacle_on)  # as the obstacle's
         east = jnp.cos(ctx.q[4])  # dx/dt = v cos(theta)
         room = jnp.where(jnp.abs(east) * v_max > v_max * ramp, v_max * ramp / jnp.maximum(jnp.abs(east), 1e-9), v_max)
         v_hi = jnp.where(east > 0, room, v_max)
