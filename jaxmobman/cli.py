@@ -216,6 +216,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-record-mb", type=_positive_int("--max-record-mb"), default=1024, help="MB of recordings at most (1024)"
     )
     tp.add_argument(
+        "--max-frames-per-s",
+        type=_positive_int("--max-frames-per-s"),
+        default=100,
+        help="frames a connection may send per second (100; the page sends at most 50): beyond, they are dropped "
+        "and counted, and a connection that floods is closed",
+    )
+    tp.add_argument(
         "--allow-origin",
         action="append",
         default=[],
@@ -530,6 +537,8 @@ def _teleop(parser, args) -> int:
         max_recordings=args.max_recordings,
         max_record_bytes=args.max_record_mb << 20,
         token=token,
+        max_frames_per_s=float(args.max_frames_per_s),
+        frame_burst=max(args.max_frames_per_s // 2, 1),
     )
     try:
         serve(server, args.host, args.port)

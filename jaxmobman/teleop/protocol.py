@@ -31,11 +31,15 @@ Server to client: ``welcome`` (once: ``session``, ``tier``, ``dt``, ``max_speed`
 ``state_every`` control steps: ``step``, ``t``, ``q``, ``xi``, ``xi_ref``, ``xi_dot_cmd``,
 ``xi_dot_f``, ``u``, ``speed_cmd``, ``speed_filtered``, ``alpha``, ``beta``, ``active``,
 ``active_index``, ``potential``, ``clearance``, ``obstacles``, ``paused``, ``recording``,
-``recorded_steps``, ``missed_deadlines``, ``step_s``, ``step_p99_s``, ``period_s``); ``recording``
+``recorded_steps``, ``missed_deadlines`` (late steps and skipped periods), ``lost_periods`` (the
+periods skipped after a stall), ``dropped_frames`` (this connection's frames beyond the rate),
+``step_s``, ``step_p99_s``, ``period_s``); ``recording``
 (a recording started); ``recorded`` (``path``, ``steps``); ``error`` (``error``: what was wrong,
 ``request``: the message type if known). A message that fails validation is answered with an
 ``error`` and dropped: nothing of it reaches the controller. A server with every session slot
-taken sends an ``error`` and closes the socket with code 1013 (try again later).
+taken sends an ``error`` and closes the socket with code 1013 (try again later). Frames beyond
+the server's rate (``--max-frames-per-s``) are dropped unread (one ``error`` says so), and a
+connection that keeps flooding is closed with code 1008.
 """
 
 from __future__ import annotations

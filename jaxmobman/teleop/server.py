@@ -6,7 +6,13 @@ refusal) stepped by its own control task at the control period, against absolute
 
 - a step that ends after its deadline counts as a **missed deadline** (reported in every state
   message); the simulation still advances exactly one step per period of simulated time, and the
-  loop re-synchronises its clock if it falls more than ``resync_periods`` behind;
+  loop skips whole periods if it falls more than ``resync_periods`` behind, each skipped period
+  counted as a missed deadline too (and in ``lost_periods``): time the loop lost is never hidden;
+- each socket's frames are read fairly (:mod:`jaxmobman.teleop.rate_limit`): a yield after every
+  frame, and frames beyond ``max_frames_per_s`` are dropped unparsed and counted
+  (``dropped_frames`` in the state messages and in ``/health``), so one flooding client cannot
+  take the other sessions' control time; a connection that has dropped ten bursts' worth is a
+  flood, not a burst, and is closed (code 1008), freeing its slot;
 - states go to the page every ``state_every`` steps (50 Hz at the default 100 Hz control);
 - every client message is validated by :func:`jaxmobman.teleop.protocol.parse` before anything of
   it reaches the session; a bad one is answered with an ``error`` and dropped;
@@ -30,6 +36,7 @@ import numpy as np
 
 from jaxmobman.teleop import protocol
 from jaxmobman.teleop.origin import SECURITY_HEADERS, OriginPolicy
+from jaxmobman.teleop.rate_limit import FrameBudget
 from jaxmobman.teleop.session import MAX_OBSTACLES, LiveSession, write_recording
 
 _STATIC = {"app.js": "application/javascript", "style.css": "text/css", "index.html": "text/html"}
@@ -52,6 +59,9 @@ class TeleopServer:
       origin_policy: which ``Host`` and ``Origin`` headers are accepted
         (:class:`~jaxmobman.teleop.origin.OriginPolicy`; default: loopback names and the page's own
         origin only).
+      max_frames_per_s, frame_burst: each connection's frame budget
+        (:class:`~jaxmobman.teleop.rate_limit.FrameBudget`); frames beyond it are dropped, and a
+        connection that has dropped ``10 * frame_burst`` of them is closed with code 1008.
     """
 
     def __init__(
@@ -71,7 +81,10 @@ class TeleopServer:
         max_recordings: int = 100,
         max_record_bytes: int = 1 << 30,
         token: str | None = None,
+        max_frames_per_s: float = 100.0,
+        frame_burst: int = 50,
     ):
+        FrameBudget(max_frames_per_s, frame_burst, 0.0)  # validates both
         if not (isinstance(max_sessions, int) and max_sessions >= 1):
             raise ValueError(f"max_sessions = {max_sessions!r}: expected an integer >= 1")
         if not (isinstance(state_every, int) and state_every >= 1):
@@ -102,6 +115,12 @@ class TeleopServer:
         self._ids = itertools.count(1)
         self._recordings = itertools.count(1)
         self.refused = 0
+        self.max_frames_per_s, self.frame_burst = max_frames_per_s, frame_burst
+        self.flood_drops = 10 * frame_burst  # dropped frames after which a connection is closed
+        self.closed_floods = 0
+        self.budgets: dict[int, FrameBudget] = {}
+        self.lost: dict[int, int] = {}
+        self.dropped_frames = 0  # over every connection, closed ones included
 
     def new_session(self) -> LiveSession:
         return LiveSession(self.plant, self.scenario, self.robot, self.gains, controller=self.controller)
@@ -176,6 +195,8 @@ class TeleopServer:
                 "refused": self.refused,
                 "refused_origin": self.refused_origin,
                 "refused_token": self.refused_token,
+                "dropped_frames": self.dropped_frames,
+                "closed_floods": self.closed_floods,
             }
         )
 
@@ -199,18 +220,38 @@ class TeleopServer:
         session = self.new_session()
         self.sessions[sid] = session
         self.missed[sid] = 0
+        self.lost[sid] = 0
         self.periods[sid] = collections.deque(maxlen=100)
+        loop = asyncio.get_running_loop()
+        budget = self.budgets[sid] = FrameBudget(self.max_frames_per_s, self.frame_burst, loop.time())
         control = {"paused": False}
         await ws.send_str(self._welcome(sid, session))
         task = asyncio.create_task(self._control_loop(sid, session, ws, control))
         try:
             async for msg in ws:
+                if msg.type == WSMsgType.ERROR:
+                    break
+                if msg.type not in (WSMsgType.TEXT, WSMsgType.BINARY):
+                    continue
+                if not budget.admit(loop.time()):
+                    self.dropped_frames += 1
+                    limit = f"{self.max_frames_per_s:g} per second"
+                    if budget.dropped == 1:  # said once; the count goes on in every state message
+                        await self._reply_error(ws, f"rate limit: frames beyond {limit} are dropped (dropped_frames)")
+                    if budget.dropped > self.flood_drops:  # a flood, not a burst: free the slot
+                        self.closed_floods += 1
+                        await self._reply_error(ws, f"closed: {budget.dropped} frames beyond {limit} (a flood)")
+                        await ws.close(code=1008, message=b"frame flood")
+                        break
+                    # Read this socket again only once a frame would be admitted: the rest of a
+                    # flood waits in the client's own buffers.
+                    await asyncio.sleep(budget.wait(loop.time()))
+                    continue
                 if msg.type == WSMsgType.TEXT:
                     await self._handle(sid, session, ws, control, msg.data)
-                elif msg.type == WSMsgType.BINARY:
+                else:
                     await self._reply_error(ws, protocol.ProtocolError("binary frames are not part of the protocol"))
-                elif msg.type == WSMsgType.ERROR:
-                    break
+                await asyncio.sleep(0)  # buffered frames come without a yield: let the other sessions run
         finally:
             task.cancel()
             try:
@@ -219,6 +260,8 @@ class TeleopServer:
                 pass
             self.sessions.pop(sid, None)
             self.missed.pop(sid, None)
+            self.lost.pop(sid, None)
+            self.budgets.pop(sid, None)
             self.periods.pop(sid, None)
         return ws
 
@@ -242,7 +285,10 @@ class TeleopServer:
         text = str(exc)
         request = getattr(exc, "request", None) or request
         if not ws.closed:
-            await ws.send_str(protocol.encode("error", error=text, request=request))
+            try:
+                await ws.send_str(protocol.encode("error", error=text, request=request))
+            except ConnectionError:  # the client went away meanwhile: nothing to tell
+                pass
 
     async def _handle(self, sid: int, session: LiveSession, ws, control: dict, data: str) -> None:
         try:
@@ -260,7 +306,7 @@ class TeleopServer:
             if session.recording is not None:  # a reset ends the recording: it is saved, not lost
                 error = await self._stop_recording(sid, session, ws)
             session.reset()
-            self.missed[sid] = 0
+            self.missed[sid] = self.lost[sid] = 0
         elif msg.type == "add_obstacle":
             error = session.add_obstacle(f["x"], f["y"])
         elif msg.type == "remove_obstacle":
@@ -332,6 +378,8 @@ class TeleopServer:
                 state.update(
                     paused=control["paused"],
                     missed_deadlines=self.missed[sid],
+                    lost_periods=self.lost[sid],
+                    dropped_frames=self.budgets[sid].dropped,
                     period_s=float(np.mean(periods)) if periods else dt,
                 )
                 try:
@@ -341,8 +389,13 @@ class TeleopServer:
             now = loop.time()
             if now > deadline:
                 self.missed[sid] += 1
-                if now - deadline > self.resync_periods * dt:
-                    deadline = now  # far behind (a stall): start again from now
+                late = now - deadline
+                if late > self.resync_periods * dt:
+                    # Far behind (a stall): skip the whole periods lost, each one a missed deadline.
+                    lost = int(late / dt)
+                    self.missed[sid] += lost
+                    self.lost[sid] += lost
+                    deadline += lost * dt
                 await asyncio.sleep(0)
             else:
                 await asyncio.sleep(deadline - now)

@@ -102,7 +102,8 @@ function updateReadout(s) {
   $("alpha").textContent = s.alpha.toFixed(3);
   $("time").textContent = `${s.t.toFixed(2)} s`;
   $("latency").textContent = `${(1e3 * s.step_s).toFixed(3)} ms (p99 ${(1e3 * s.step_p99_s).toFixed(3)} ms)`;
-  $("missed").textContent = `${s.missed_deadlines}`;
+  $("missed").textContent = `${s.missed_deadlines}` + (s.lost_periods ? ` (${s.lost_periods} periods lost)` : "");
+  $("dropped").textContent = `${s.dropped_frames}`;
   $("recording").textContent = s.recording ? `yes, ${s.recorded_steps} steps` : "no";
   $("record").classList.toggle("on", s.recording);
   $("record").textContent = s.recording ? "Stop recording" : "Record";

@@ -1,0 +1,100 @@
+"""Fair service on the live page: a flooding client cannot take another session's control time,
+frames beyond the rate are dropped and counted, and time the loop loses is counted."""
+
+import asyncio
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import aiohttp
+import pytest
+from teleop_helpers import RunningServer
+from test_teleop import _recv
+
+import jaxmobman as jm
+from jaxmobman.teleop.rate_limit import FrameBudget
+from jaxmobman.teleop.server import TeleopServer
+
+FLOOD = str(Path(__file__).with_name("flood_client.py"))
+
+
+def test_the_frame_budget_admits_the_burst_then_the_rate():
+    budget = FrameBudget(rate=10.0, burst=3, now=0.0)
+    assert [budget.admit(0.0) for _ in range(4)] == [True, True, True, False]
+    assert budget.dropped == 1 and budget.wait(0.0) == pytest.approx(0.1)
+    assert not budget.admit(0.05) and budget.admit(0.1)  # one frame per 1/rate
+    assert [budget.admit(10.0) for _ in range(4)] == [True, True, True, False]  # the burst never grows past 3
+    assert budget.dropped == 3
+    for bad in ({"rate": 0.0, "burst": 1}, {"rate": float("nan"), "burst": 1}, {"rate": 5.0, "burst": 0}):
+        with pytest.raises(ValueError, match=r"rate|burst"):
+            FrameBudget(now=0.0, **bad)
+
+
+async def _steps_during(url: str, seconds: float) -> tuple[int, int, float]:
+    """A well-behaved session's (steps, missed deadlines, wall seconds) over ``seconds``."""
+    async with aiohttp.ClientSession() as http, http.ws_connect(url + "/ws") as ws:
+        await _recv(ws, "welcome")
+        first = await _recv(ws, "state")
+        t0 = time.monotonic()
+        await ws.send_str(json.dumps({"v": 1, "type": "joystick", "x": 0.5, "y": 0.0}))
+        last = first
+        while time.monotonic() - t0 < seconds:
+            last = await _recv(ws, "state")
+        return last["step"] - first["step"], last["missed_deadlines"] - first["missed_deadlines"], time.monotonic() - t0
+
+
+@pytest.mark.parametrize("frame", ["x", json.dumps({"v": 1, "type": "joystick", "x": 0.9, "y": 0.0})])
+def test_a_flooding_client_cannot_starve_another_session(tmp_path, frame):
+    server = TeleopServer(jm.KinematicPlant(), record_dir=tmp_path, max_sessions=2, log=lambda s: None)
+    with RunningServer(server) as rs:
+        # The flood comes from another process, as from another tab or program.
+        flood = subprocess.Popen([sys.executable, FLOOD, rs.url + "/ws", "5", frame], stdout=subprocess.PIPE, text=True)
+        time.sleep(1.0)
+        steps, missed, wall = asyncio.run(_steps_during(rs.url, 3.0))
+        out, _ = flood.communicate(timeout=60)
+        dropped, closed = server.dropped_frames, server.closed_floods
+    flooded = json.loads(out)
+    periods = wall / 0.01
+    # Without the budget and the yield, this session got 8 steps of 441 in 5 s; it now keeps real time.
+    assert steps >= 0.8 * periods, (steps, periods, missed)
+    assert steps <= periods + 5
+    assert flooded["sent"] > 10 * dropped > 0, flooded  # most of the flood never left the client's buffers
+    assert flooded["rate_limited"] == 1  # told once, then counted...
+    assert closed == 1 and flooded["closed"] == 1008  # ...and a flood is closed, freeing its slot
+
+
+def test_time_the_loop_loses_is_counted_as_missed_deadlines(tmp_path):
+    server = TeleopServer(jm.KinematicPlant(), record_dir=tmp_path, max_sessions=1, log=lambda s: None)
+    make = server.new_session
+
+    def stalling_session():
+        session = make()
+        step = session.step
+
+        def step_with_a_stall():
+            if session.step_count == 30:
+                time.sleep(0.5)  # 50 control periods
+            return step()
+
+        session.step = step_with_a_stall
+        return session
+
+    server.new_session = stalling_session
+
+    async def main():
+        async with aiohttp.ClientSession() as http, http.ws_connect(rs.url + "/ws") as ws:
+            await _recv(ws, "welcome")
+            t0 = time.monotonic()
+            state = await _recv(ws, "state")
+            while state["step"] < 150:
+                state = await _recv(ws, "state")
+            return state, time.monotonic() - t0
+
+    with RunningServer(server) as rs:
+        state, wall = asyncio.run(main())
+    assert 40 <= state["lost_periods"] <= 55, state["lost_periods"]  # the 0.5 s stall, less the catch-up
+    assert state["missed_deadlines"] >= state["lost_periods"] + 1
+    # Steps taken plus periods lost account for the wall time.
+    assert state["step"] + state["lost_periods"] == pytest.approx(wall / 0.01, rel=0.15)
