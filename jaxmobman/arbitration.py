@@ -3,9 +3,10 @@ r"""Arbitration between secondary constraints and the :math:`\beta^3` transition
 Each constraint *wants* to be active when its indicator falls below its activation threshold and
 stops wanting it only once the indicator rises above its (larger) deactivation threshold: the
 hysteresis keeps the choice from chattering. Exactly one constraint is active at every step: the
-wanting constraint of highest priority, and the manipulability constraint when no other wants it
-(as in the paper's simulation). On every switch the potential moves from the old to the new one
-over the transition time :math:`t_{tf} - t_{ti}`:
+wanting constraint of highest priority, and the default constraint, the last one (manipulability
+for the paper's four), when no other wants it (as in the paper's simulation). The functions take
+any number C of constraints, from the shape of their indicators. On every switch the potential
+moves from the old to the new one over the transition time :math:`t_{tf} - t_{ti}`:
 
 .. math::
    \beta(t) = \mathrm{clip}\left(\frac{t - t_{ti}}{t_{tf} - t_{ti}}, 0, 1\right),\qquad
@@ -30,10 +31,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxmobman.potentials import MANIPULABILITY, N_CONSTRAINTS
+from jaxmobman.potentials import N_CONSTRAINTS
 
-#: Default priority, highest first: obstacle, then the joint limits, then manipulability.
+#: Default priority of the paper's four, highest first: obstacle, the joint limits, manipulability.
 DEFAULT_PRIORITY = (0, 1, 2, 3)
+
+
+def _order(priority: tuple[int, ...] | None, n: int) -> tuple[int, ...]:
+    return tuple(range(n)) if priority is None else tuple(priority)
 
 
 class ArbitrationState(NamedTuple):
@@ -46,13 +51,13 @@ class ArbitrationState(NamedTuple):
     selection: jax.Array  # (C,) one-hot of ``active`` (carrying the soft gradient when relaxed)
 
 
-def init(dtype=jnp.float32, soft_start: bool = False) -> ArbitrationState:
-    """Manipulability active; with ``soft_start`` a transition to it from a zero potential begins
-    (P(t) = beta^3 P_manipulability), otherwise it is fully on from the first step."""
-    one_hot = jax.nn.one_hot(MANIPULABILITY, N_CONSTRAINTS, dtype=dtype)
+def init(dtype=jnp.float32, soft_start: bool = False, n: int = N_CONSTRAINTS) -> ArbitrationState:
+    """The default (last of ``n``) constraint active; with ``soft_start`` a transition to it from a
+    zero potential begins (P(t) = beta^3 P_default), otherwise it is fully on from the first step."""
+    one_hot = jax.nn.one_hot(n - 1, n, dtype=dtype)
     return ArbitrationState(
         wanting=one_hot > 0,
-        active=jnp.asarray(MANIPULABILITY, jnp.int32),
+        active=jnp.asarray(n - 1, jnp.int32),
         blend_from=jnp.zeros_like(one_hot) if soft_start else one_hot,
         beta=jnp.zeros((), dtype) if soft_start else jnp.ones((), dtype),
         selection=one_hot,
@@ -64,10 +69,12 @@ def hysteresis(wanting: jax.Array, indicator: jax.Array, on: jax.Array, off: jax
     return jnp.where(wanting, indicator < off, indicator < on)
 
 
-def select(wanting: jax.Array, priority: tuple[int, ...] = DEFAULT_PRIORITY) -> jax.Array:
-    """Index of the highest-priority wanting constraint; manipulability if none wants."""
-    chosen = jnp.asarray(MANIPULABILITY, jnp.int32)
-    for index in reversed(priority):
+def select(wanting: jax.Array, priority: tuple[int, ...] | None = None) -> jax.Array:
+    """Index of the highest-priority wanting constraint (``priority``: indices, highest first;
+    None for their order); the default (last) one if none wants."""
+    n = wanting.shape[0]
+    chosen = jnp.asarray(n - 1, jnp.int32)
+    for index in reversed(_order(priority, n)):
         chosen = jnp.where(wanting[index], jnp.int32(index), chosen)
     return chosen
 
@@ -85,7 +92,7 @@ def step(
     off: jax.Array,
     dt: float,
     transition_time: jax.Array,
-    priority: tuple[int, ...] = DEFAULT_PRIORITY,
+    priority: tuple[int, ...] | None = None,
     temperature: float | None = None,
 ) -> ArbitrationState:
     """One arbitration step: hysteresis, priority selection, transition bookkeeping.
@@ -96,31 +103,33 @@ def step(
       on, off: (C,) activation and deactivation thresholds.
       dt: control period [s].
       transition_time: () duration of a transition [s].
-      priority: constraint indices, highest priority first (static).
+      priority: constraint indices, highest priority first (static); None: their order.
       temperature: None for the exact rule; a positive number (in the indicators' units) for the
         straight-through soft gradient of the module docstring (static).
     """
-    wanting = hysteresis(state.wanting, indicator, on, off).at[MANIPULABILITY].set(True)
+    n = indicator.shape[0]
+    wanting = hysteresis(state.wanting, indicator, on, off).at[n - 1].set(True)
     candidate = select(wanting, priority)
     switched = candidate != state.active
     advanced = jnp.minimum(state.beta + dt / transition_time, 1.0)
     # On a switch, beta restarts at 0, so this step's P equals the previous blend exactly.
     blend_from = jnp.where(switched, blend_weights(state._replace(beta=advanced)), state.blend_from)
     beta = jnp.where(switched, jnp.zeros_like(state.beta), advanced)
-    selection = jax.nn.one_hot(candidate, N_CONSTRAINTS, dtype=state.blend_from.dtype)
+    selection = jax.nn.one_hot(candidate, n, dtype=state.blend_from.dtype)
     if temperature is not None:
         soft = soft_selection(state.wanting, indicator, on, off, temperature, priority)
         selection = selection + (soft - jax.lax.stop_gradient(soft))
     return ArbitrationState(wanting, candidate, blend_from, beta, selection)
 
 
-def soft_selection(wanting, indicator, on, off, temperature: float, priority=DEFAULT_PRIORITY) -> jax.Array:
+def soft_selection(wanting, indicator, on, off, temperature: float, priority=None) -> jax.Array:
     """Probabilities (C,) of each constraint being chosen, from sigmoid-relaxed hysteresis flags."""
+    n = indicator.shape[0]
     threshold = jnp.where(wanting, off, on)
-    s = jax.nn.sigmoid((threshold - indicator) / temperature).at[MANIPULABILITY].set(1.0)
+    s = jax.nn.sigmoid((threshold - indicator) / temperature).at[n - 1].set(1.0)
     p = jnp.zeros_like(s)
     none_before = jnp.ones((), s.dtype)
-    for index in priority:
+    for index in _order(priority, n):
         p = p.at[index].set(s[index] * none_before)
         none_before = none_before * (1.0 - s[index])
     return p

@@ -24,13 +24,13 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmobman import arbitration, constraints, setpoint
+from jaxmobman import arbitration, constraints, linalg, setpoint
 from jaxmobman._util import (
     _short,
     as_float_array,
@@ -42,32 +42,16 @@ from jaxmobman._util import (
     safe_div,
     safe_norm,
 )
-from jaxmobman.constraints import DEFAULT_CONSTRAINTS, Context, ManipulabilityConstraint
-from jaxmobman.kinematics import (
-    ArmTerms,
-    arm_terms,
-    end_effector,
-    end_effector_xy,
-    input_matrix,
-    jacobian_bar,
-    jbar_columns,
-    manipulability,
-    weighted_pinv,
-    weighted_pinv_rows,
+from jaxmobman.constraints import (
+    Context,
+    JointLimitConstraint,
+    ManipulabilityConstraint,
+    ObstacleConstraint,
+    make_context,
 )
-from jaxmobman.potentials import (
-    MANIPULABILITY,
-    N_CONSTRAINTS,
-    OBSTACLE,
-    PotentialParams,
-    arm_manipulability,
-    choose_tangent_sign,
-    obstacle_barrier,
-    obstacle_geometry,
-    potential_terms,
-    potentials,
-    tangential_direction,
-)
+from jaxmobman.kinematics import ArmTerms, arm_terms, end_effector, end_effector_xy
+from jaxmobman.linalg import add
+from jaxmobman.potentials import PotentialParams
 from jaxmobman.robot import Robot
 
 #: Largest gains file read [bytes] (one written by ``to_dict`` is under 2 KB).
@@ -310,6 +294,7 @@ class LawTerms(NamedTuple):
     clearance: jax.Array  # () [m] smallest platform clearance
     xi: jax.Array  # (2,) end-effector position
     bounds: tuple[jax.Array, jax.Array]  # damped rated speeds (lower, upper), each (4,)
+    nu: jax.Array  # (2,) operational reference xi_dot_f + W (xi_ref - xi) that u_p follows
 
 
 #: alpha_scale when no input bounds the redundancy term (u_red = 0).
@@ -345,7 +330,7 @@ def platform_tangent_input(v_t: jax.Array, heading: jax.Array, length: jax.Array
     """
     zero = jnp.zeros_like(v_t[0])
     cross = heading[0] * v_t[1] - heading[1] * v_t[0]
-    return jnp.stack([zero, zero, heading @ v_t, cross / length])
+    return jnp.stack([zero, zero, heading[0] * v_t[0] + heading[1] * v_t[1], cross / length])
 
 
 def tangential_command(
@@ -436,8 +421,12 @@ class PaperController:
     as this package first implemented it. Each is static (a change compiles another controller).
 
     Attributes:
-      priority: constraint indices (see :data:`jaxmobman.potentials.CONSTRAINTS`), highest
-        priority first. Static: a different order compiles a different controller.
+      priority: indices into :attr:`constraints`, highest priority first; None (default) for
+        their order (obstacle, the joint limits, any ``extra_constraints``, manipulability).
+        Static: a different order compiles a different controller.
+      extra_constraints: a user's constraints (:class:`~jaxmobman.constraints.Constraint`, with
+        potential and gradient), arbitrated with the paper's four: they come after the joint
+        limits and before manipulability, which stays the default constraint (last).
       switch_temperature: None (default) for the exact arbitration; a positive temperature gives
         the discrete choice of the active constraint a straight-through soft gradient (forward
         values unchanged; see :mod:`jaxmobman.arbitration`). Used by gain tuning.
@@ -474,7 +463,7 @@ class PaperController:
         honest.
     """
 
-    priority: tuple[int, ...] = arbitration.DEFAULT_PRIORITY
+    priority: tuple[int, ...] | None = None
     switch_temperature: float | None = None
     joint_barrier: bool = True
     directional_slowing: bool = True
@@ -484,6 +473,10 @@ class PaperController:
     rated_acceleration: bool = True
     acceleration_guard: bool = True
     arm_manipulability: bool = True
+    extra_constraints: tuple = ()
+
+    #: The linear-algebra form :meth:`law_terms` is computed in (:mod:`jaxmobman.linalg`).
+    form: ClassVar = linalg.SCALAR
 
     @classmethod
     def original(cls, **changes) -> PaperController:
@@ -496,10 +489,20 @@ class PaperController:
         return {name: getattr(self, name) for name in FIXES}
 
     def __post_init__(self):
-        if sorted(self.priority) != list(range(N_CONSTRAINTS)):
+        if not isinstance(self.extra_constraints, tuple):
             raise ValueError(
-                f"PaperController.priority = {self.priority}: expected a permutation of {tuple(range(N_CONSTRAINTS))}"
+                f"PaperController.extra_constraints = {self.extra_constraints!r}: expected a tuple of constraints"
             )
+        if isinstance(self.priority, list):
+            object.__setattr__(self, "priority", tuple(self.priority))
+        constraints.check("PaperController", self.constraints)
+        n = len(self.constraints)
+        if self.priority is not None:
+            if not isinstance(self.priority, tuple) or sorted(self.priority) != list(range(n)):
+                raise ValueError(
+                    f"PaperController.priority = {self.priority!r}: expected None or a permutation of "
+                    f"{tuple(range(n))} (indices into the {n} constraints {list(constraints.names(self.constraints))})"
+                )
         if self.switch_temperature is not None and not self.switch_temperature > 0:
             raise ValueError(
                 f"PaperController.switch_temperature = {self.switch_temperature!r}: expected None or a number > 0"
@@ -514,7 +517,7 @@ class PaperController:
         dtype = q0.dtype
         return ControllerState(
             filter=setpoint.init(end_effector(robot, q0)),
-            arbitration=arbitration.init(dtype, soft_start=self.soft_start),
+            arbitration=arbitration.init(dtype, soft_start=self.soft_start, n=len(self.constraints)),
             alpha=jnp.zeros((), dtype),
             tangent_sign=jnp.ones((n_obstacles,), dtype),
             u_prev=jnp.zeros((4,), dtype),
@@ -568,74 +571,55 @@ class PaperController:
     ) -> LawTerms:
         """Everything one control period computes before the alpha scaling (see :meth:`step`).
 
-        This is the fast form: every small vector and matrix (J̄, J̄*, I - J̄*J̄, ∇P S) is written
-        out as its scalar entries, and ∇P is derived by hand
-        (:func:`~jaxmobman.potentials.potential_terms`), so ``vmap`` over scenarios gives
-        elementwise operations over the batch that XLA fuses into a few vectorised loops.
-        :class:`ReferenceController` is the same law written with matrices and autodiff; the
-        tests check that both give the same trajectories.
+        The paper's terms are written here once, on the operations of the controller's
+        linear-algebra ``form`` (:mod:`jaxmobman.linalg`): :data:`~jaxmobman.linalg.SCALAR` for
+        this class (every small matrix as its scalar entries and every gradient derived by hand,
+        so ``vmap`` over scenarios gives elementwise operations XLA fuses into a few vectorised
+        loops), :data:`~jaxmobman.linalg.MATRIX` for :class:`ReferenceController` (matrices and
+        ``jax.jacobian``); the tests check that both give the same trajectories.
         """
+        form = self.form
         arm = self.measure(robot, q) if arm is None else arm
         xi = jnp.stack(end_effector_xy(q, arm))
-        cols = jbar_columns(arm)  # J̄, by columns
-        rows = weighted_pinv_rows(cols, gains.Mx, gains.pinv_sigma_floor, gains.pinv_damping)  # J̄*, by rows
-        null = [
-            [float(i == j) - (rows[i][0] * cols[j][0] + rows[i][1] * cols[j][1]) for j in range(4)] for i in range(4)
-        ]
+        _, jstar, null = form.pseudo_inverse(robot, gains, q, arm)  # J̄* (Remark 1), I - J̄*J̄
+        rows = form.rows(jstar)
 
-        params = self._potential_params(gains)
-        terms = potential_terms(robot, q, arm, obstacles, mask, params)
-        n_dot_h = terms.normal_x * arm.c + terms.normal_y * arm.s  # (K,)
-        ctx = Context(
-            robot, gains, q, terms.clearance, n_dot_h, terms.manipulability, terms.arm_manipulability, obstacles, mask
-        )
-        ind = constraints.indicators(self.constraints, ctx)
+        # Arbitration on the indicators (section 3), then the beta^3 blend of the potentials.
+        items = self.constraints
+        ctx = make_context(robot, gains, q, obstacles, mask, arm)
+        ind = constraints.indicators(items, ctx)
         arb, weights = self._arbitrate(gains, state, ind, dt)
-        w_obs, w_j1, w_j2, w_m = (weights[i] for i in range(N_CONSTRAINTS))
-        p_all = terms.values
-        potential = w_obs * p_all[0] + w_j1 * p_all[1] + w_j2 * p_all[2] + w_m * p_all[3]
-        safety = potential - w_m * p_all[MANIPULABILITY]
+        p_all = constraints.potentials(items, ctx)
+        default = len(items) - 1
+        potential = add(*(weights[i] * p_all[i] for i in range(len(items))))
+        safety = potential - weights[default] * p_all[default]
 
         # Set-point filter (eqs. 4-5); the speed cap needs J̄* d along the operator's direction.
         bounds = self.input_bounds(ctx)
         cmd = self.slow_towards_constraints(robot, gains, xi_dot_cmd, rows, bounds)
         raw_speed = safe_norm(cmd)
-        d = safe_div(cmd, raw_speed)
-        rates = jnp.stack([r[0] * d[0] + r[1] * d[1] for r in rows])
+        rates = form.matvec(jstar, safe_div(cmd, raw_speed))
         filt, k_f = self._set_point(robot, gains, state, cmd, raw_speed, rates, safety, dt, rows, bounds)
-        xi_ref = state.filter.xi_ref
-        xi_dot_f = filt.xi_dot_f
 
         # Operational term (section 2.3): u_p = J̄* (xi_dot_f + W (xi_ref - xi)).
-        e = xi_dot_f + gains.W * (xi_ref - xi)
-        u_p = jnp.stack([r[0] * e[0] + r[1] * e[1] for r in rows])
+        nu = filt.xi_dot_f + gains.W * (state.filter.xi_ref - xi)
+        u_p = form.matvec(jstar, nu)
 
-        # Redundancy term (section 3): grad_n = ∇ᵀP S (I - J̄*J̄); ∇P has no theta or wheel part,
-        # so ∇ᵀP S = [dP/dqb1, dP/dqb2, heading . dP/dp, 0].
-        gs = (
-            w_j1 * terms.d_joint[0] + w_m * terms.d_manipulability[0],
-            w_j2 * terms.d_joint[1] + w_m * terms.d_manipulability[1],
-            w_obs * (terms.d_obstacle[0] * arm.c + terms.d_obstacle[1] * arm.s),
-        )
-        grad_n = jnp.stack([gs[0] * null[0][j] + gs[1] * null[1][j] + gs[2] * null[2][j] for j in range(4)])
+        # Redundancy term (section 3): grad_n = ∇ᵀP S (I - J̄*J̄), P the blend of the potentials.
+        def context_at(qq, arm_qq):
+            return make_context(robot, gains, qq, obstacles, mask, arm_qq)
 
-        # Tangential component: sum_k |phi'(c_k)| t_k, t_k = s_k rot90(n_k), signs frozen inside.
-        speed_f = safe_norm(xi_dot_f)
-        tx = jnp.where(speed_f > 1e-3, xi_dot_f[0], arm.c)
-        ty = jnp.where(speed_f > 1e-3, xi_dot_f[1], arm.s)
-        fresh = jnp.where(terms.normal_x * ty - terms.normal_y * tx >= 0.0, 1.0, -1.0)  # choose_tangent_sign
-        sign = jnp.where(terms.clearance < gains.obstacle_influence, state.tangent_sign, fresh)
-        push = jnp.abs(terms.slope) * sign
-        vtx = w_obs * ordered_sum(-push * terms.normal_y)
-        vty = w_obs * ordered_sum(push * terms.normal_x)
-        zero = jnp.zeros_like(vtx)
-        u_t = jnp.stack([zero, zero, arm.c * vtx + arm.s * vty, (arm.c * vty - arm.s * vtx) / robot.platform_radius])
+        grads = form.input_gradients(items, ctx, context_at)
+        grad_n = form.vecmat(form.blend(weights, grads), null)
+
+        # The obstacle's tangential component, and u_red = (I - J̄*J̄) u0.
+        u_t, sign = self._tangential_input(robot, gains, state, ctx, weights, filt.xi_dot_f)
         u0 = -gains.K * grad_n + tangential_command(
             grad_n, u_t, gains.K, gains.tangential_gain, self._tangent_eps(gains)
         )
-        u_red = jnp.stack([sum(null[i][j] * u0[j] for j in range(4)) for i in range(4)])
+        u_red = form.matvec(null, u0)
 
-        law = LawTerms(
+        return LawTerms(
             filter=filt,
             arbitration=arb,
             weights=weights,
@@ -646,25 +630,61 @@ class PaperController:
             potentials=p_all,
             potential=potential,
             indicators=ind,
-            clearance=jnp.min(terms.clearance),
+            clearance=jnp.min(ctx.clearance),
             xi=xi,
             bounds=bounds,
+            nu=nu,
         )
-        return law
+
+    def _tangential_input(self, robot, gains, state, ctx: Context, weights, xi_dot_f):
+        r"""``(u_t, sign)``: the inputs (4,) that steer the platform along
+        :math:`w_{obs}\sum_k |\varphi'(c_k)|\,t_k`, :math:`t_k = s_k\,\mathrm{rot}_{90}(n_k)`
+        (:func:`platform_tangent_input`), and the sides :math:`s_k` (K,): chosen along the travel
+        (:func:`~jaxmobman.potentials.choose_tangent_sign`) outside an obstacle's influence,
+        frozen inside it. Zero with no obstacle constraint."""
+        index = self._obstacle_index()
+        if index is None:
+            zero = jnp.zeros_like(ctx.q[0])
+            return jnp.stack([zero] * 4), state.tangent_sign
+        arm = ctx.arm
+        speed_f = safe_norm(xi_dot_f)
+        tx = jnp.where(speed_f > 1e-3, xi_dot_f[0], arm.c)
+        ty = jnp.where(speed_f > 1e-3, xi_dot_f[1], arm.s)
+        fresh = jnp.where(ctx.normal_x * ty - ctx.normal_y * tx >= 0.0, 1.0, -1.0)  # choose_tangent_sign
+        sign = jnp.where(ctx.clearance < gains.obstacle_influence, state.tangent_sign, fresh)
+        push = jnp.abs(self.constraints[index].slopes(ctx)) * sign
+        w_obs = weights[index]
+        v_t = (w_obs * ordered_sum(-push * ctx.normal_y), w_obs * ordered_sum(push * ctx.normal_x))
+        return platform_tangent_input(v_t, (arm.c, arm.s), robot.platform_radius), sign
 
     # Pieces shared by the fast and the reference forms ------------------------------------------
-
-    def _potential_params(self, gains: Gains) -> PotentialParams:
-        return gains.potential_params(self.joint_barrier, self.arm_manipulability)
 
     def _tangent_eps(self, gains: Gains) -> jax.Array | float:
         return gains.tangent_eps if self.regularised_tangent else 0.0
 
     @property
     def constraints(self) -> tuple:
-        """The four constraints in the paper's order (:data:`jaxmobman.potentials.CONSTRAINTS`), the
-        manipulability indicator as ``arm_manipulability`` selects."""
-        return (*DEFAULT_CONSTRAINTS[:3], ManipulabilityConstraint(arm=self.arm_manipulability))
+        """The constraints in arbitration order: the paper's four
+        (:data:`jaxmobman.potentials.CONSTRAINTS`), the joint-limit potentials as ``joint_barrier``
+        and the manipulability indicator as ``arm_manipulability`` select, with
+        ``extra_constraints`` before manipulability (the default constraint, last)."""
+        return (
+            ObstacleConstraint(),
+            JointLimitConstraint(0, barrier=self.joint_barrier),
+            JointLimitConstraint(1, barrier=self.joint_barrier),
+            *self.extra_constraints,
+            ManipulabilityConstraint(arm=self.arm_manipulability),
+        )
+
+    @property
+    def priority_order(self) -> tuple[int, ...]:
+        """``priority``, or the constraints' order when it is None: indices, highest first."""
+        return tuple(range(len(self.constraints))) if self.priority is None else self.priority
+
+    def _obstacle_index(self) -> int | None:
+        """Index of the obstacle constraint (whose tangential component the law adds), or None."""
+        found = [i for i, c in enumerate(self.constraints) if isinstance(c, ObstacleConstraint)]
+        return found[0] if found else None
 
     def input_bounds(self, ctx: Context) -> tuple[jax.Array, jax.Array]:
         r"""The rated speeds damped by the safety constraints: ``(u_lower, u_upper)``, each (4,).
@@ -719,7 +739,7 @@ class PaperController:
     def _arbitrate(self, gains: Gains, state: ControllerState, ind: jax.Array, dt: float):
         on, off = constraints.thresholds(self.constraints, gains)
         arb = arbitration.step(
-            state.arbitration, ind, on, off, dt, gains.transition_time, self.priority, self.switch_temperature
+            state.arbitration, ind, on, off, dt, gains.transition_time, self.priority_order, self.switch_temperature
         )
         return arb, arbitration.blend_weights(arb)
 
@@ -796,100 +816,14 @@ class PaperController:
 
 @dataclasses.dataclass(frozen=True)
 class ReferenceController(PaperController):
-    """The same controller as :class:`PaperController`, written the way the paper writes it.
+    """The same controller as :class:`PaperController`, in the form the paper writes it.
 
-    Matrices (J̄ (2, 4), J̄* (4, 2), S (7, 4), I - J̄*J̄ (4, 4)) and ∇P by ``jax.value_and_grad``
-    of :func:`~jaxmobman.potentials.potentials`. Slower under ``vmap`` on CPU (tiny matrices
-    innermost); it is kept as the readable reference the fast form is tested against, and
-    accepts a full (4, 4) ``Mx`` through :func:`~jaxmobman.kinematics.weighted_pinv`.
+    :meth:`~PaperController.law_terms` in :data:`~jaxmobman.linalg.MATRIX` form: J̄ (2, 4),
+    J̄* (4, 2), S (7, 4), I - J̄*J̄ (4, 4) as matrices and ∇P by ``jax.jacobian`` of the
+    constraints' potentials, where :class:`PaperController` writes every entry out and uses the
+    hand-derived gradients. Slower under ``vmap`` on CPU (tiny matrices innermost); it is kept as
+    the readable reference the fast form is tested against, and accepts a full (4, 4) ``Mx``
+    through :func:`~jaxmobman.kinematics.weighted_pinv`.
     """
 
-    def law_terms(
-        self,
-        robot: Robot,
-        gains: Gains,
-        state: ControllerState,
-        q: jax.Array,
-        xi_dot_cmd: jax.Array,
-        obstacles: jax.Array,
-        mask: jax.Array,
-        dt: float,
-        arm: ArmTerms | None = None,
-    ) -> LawTerms:
-        """The terms of one control period (as :meth:`PaperController.law_terms`), with matrices."""
-        del arm  # recomputed from q by the matrix functions
-        xi = end_effector(robot, q)
-        jbar = jacobian_bar(robot, q)  # (2, 4)
-        jstar = weighted_pinv(jbar, gains.Mx, gains.pinv_sigma_floor, gains.pinv_damping)  # (4, 2)
-        null = jnp.eye(4, dtype=q.dtype) - jstar @ jbar  # (4, 4) I - J* J̄
-        s_mat = input_matrix(robot, q)  # (7, 4)
-
-        # Arbitration on the indicators, then the beta^3 blend of the potentials.
-        pparams = self._potential_params(gains)
-        geom = obstacle_geometry(robot, q, obstacles, mask)
-        heading = s_mat[2:4, 2]
-        ctx = Context(
-            robot,
-            gains,
-            q,
-            geom.clearance,
-            geom.normal @ heading,
-            manipulability(robot, q),
-            arm_manipulability(robot, q),
-            obstacles,
-            mask,
-        )
-        ind = constraints.indicators(self.constraints, ctx)  # (C,)
-        arb, weights = self._arbitrate(gains, state, ind, dt)
-
-        def blended(qq):
-            p = potentials(robot, qq, obstacles, mask, pparams)
-            return weights @ p, p
-
-        (potential, p_all), grad_p = jax.value_and_grad(blended, has_aux=True)(q)  # grad_p (7,)
-        safety = weights @ p_all - weights[MANIPULABILITY] * p_all[MANIPULABILITY]
-
-        # Set-point filter (eqs. 4-5) with K_f from the speed cap, alpha and the safety potential.
-        rows = tuple((jstar[i, 0], jstar[i, 1]) for i in range(4))
-        bounds = self.input_bounds(ctx)
-        cmd = self.slow_towards_constraints(robot, gains, xi_dot_cmd, rows, bounds)
-        raw_speed = safe_norm(cmd)
-        direction = safe_div(cmd, raw_speed)
-        filt, k_f = self._set_point(robot, gains, state, cmd, raw_speed, jstar @ direction, safety, dt, rows, bounds)
-
-        # Operational term (section 2.3).
-        u_p = jstar @ (filt.xi_dot_f + gains.W * (state.filter.xi_ref - xi))
-
-        # Redundancy term (section 3): gradient projection plus the obstacle's tangential part.
-        grad_n = (grad_p @ s_mat) @ null  # (4,)  ∇ᵀP S (I - J*J̄)
-        travel = jnp.where(safe_norm(filt.xi_dot_f) > 1e-3, filt.xi_dot_f, heading)
-        inside = geom.clearance < gains.obstacle_influence
-        sign = jnp.where(inside, state.tangent_sign, choose_tangent_sign(geom.normal, travel))
-        dphi = jax.jvp(
-            lambda c: obstacle_barrier(c, gains.obstacle_influence),
-            (geom.clearance,),
-            (jnp.ones_like(geom.clearance),),
-        )[1]  # (K,) dφ/dc
-        v_t = weights[OBSTACLE] * (jnp.abs(dphi) @ tangential_direction(geom.normal, sign))  # (2,) world
-        u_t = platform_tangent_input(v_t, heading, robot.platform_radius)  # (4,)
-        u0 = -gains.K * grad_n + tangential_command(
-            grad_n, u_t, gains.K, gains.tangential_gain, self._tangent_eps(gains)
-        )
-        u_red = null @ u0
-
-        law = LawTerms(
-            filter=filt,
-            arbitration=arb,
-            weights=weights,
-            tangent_sign=sign,
-            u_p=u_p,
-            u_red=u_red,
-            k_f=k_f,
-            potentials=p_all,
-            potential=potential,
-            indicators=ind,
-            clearance=jnp.min(geom.clearance),
-            xi=xi,
-            bounds=bounds,
-        )
-        return law
+    form: ClassVar = linalg.MATRIX

@@ -232,3 +232,44 @@ def weighted_pinv_rows(
     a00, a11 = a00 + lam2, a11 + lam2
     inv_det = 1.0 / (a00 * a11 - a01 * a01)
     return tuple(((bx * a11 - by * a01) * inv_det, (by * a00 - bx * a01) * inv_det) for bx, by in b)
+
+
+def _cross(ax, ay, bx, by):
+    return ax * by - ay * bx
+
+
+class Minors(NamedTuple):
+    r"""The six 2x2 minors of :math:`\bar J` and their derivatives in qb1 and qb2 (scalars)."""
+
+    minors: tuple  # (6,) l1 x l2, -E.h, E x m, -l2.h, l2 x (m + l1), (m + E).h
+    d_qb1: tuple  # (6,) d minor / d qb1
+    d_qb2: tuple  # (6,) d minor / d qb2
+    l1_dot_l2: jax.Array  # () d w_b / d qb2, w_b = l1 x l2 = minors[0]
+
+
+def manipulability_minors(arm: ArmTerms) -> Minors:
+    r"""The minors of :math:`\bar J` behind :math:`w = \sqrt{\det(\bar J\bar J^T)}`, on scalars.
+
+    Cauchy-Binet: :math:`\det(\bar J\bar J^T) = \sum_{i<j} (\bar J_{:,i} \times \bar J_{:,j})^2`,
+    the six minors being (with :math:`E = l_1 + l_2`, mount m, heading h, all world-frame vectors)
+    :math:`l_1\times l_2,\ -E\cdot h,\ E\times m,\ -l_2\cdot h,\ l_2\times(m + l_1),\ (m+E)\cdot h`;
+    each minor's derivative follows from :math:`\partial l_i/\partial q = \mathrm{rot}_{90}(l_i)`.
+    The first minor is the arm's own :math:`w_b = l_1 l_2 \sin q_{b2}`. None depends on the
+    platform's pose: :math:`\det(\bar J \bar J^T)` is invariant to it.
+    """
+    hx, hy = arm.c, arm.s
+    ex, ey = arm.l1x + arm.l2x, arm.l1y + arm.l2y
+    e_cross_h, l2_cross_h = _cross(ex, ey, hx, hy), _cross(arm.l2x, arm.l2y, hx, hy)
+    e_dot_m, l2_dot_m = ex * arm.mx + ey * arm.my, arm.l2x * arm.mx + arm.l2y * arm.my
+    l1_dot_l2 = arm.l1x * arm.l2x + arm.l1y * arm.l2y
+    minors = (
+        _cross(arm.l1x, arm.l1y, arm.l2x, arm.l2y),
+        -(ex * hx + ey * hy),
+        _cross(ex, ey, arm.mx, arm.my),
+        -(arm.l2x * hx + arm.l2y * hy),
+        _cross(arm.l2x, arm.l2y, arm.mx + arm.l1x, arm.my + arm.l1y),
+        (arm.mx + ex) * hx + (arm.my + ey) * hy,
+    )
+    d_qb1 = (0.0, -e_cross_h, -e_dot_m, -l2_cross_h, -l2_dot_m, e_cross_h)
+    d_qb2 = (l1_dot_l2, -l2_cross_h, -l2_dot_m, -l2_cross_h, -l2_dot_m - l1_dot_l2, l2_cross_h)
+    return Minors(minors, d_qb1, d_qb2, l1_dot_l2)

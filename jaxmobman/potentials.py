@@ -15,6 +15,11 @@ constraint          potential P(q)                       indicator
 Obstacles are low points: only the platform disc must avoid them, the arm passes over. The
 bracketed forms are the 2006 form's (:class:`PotentialParams` ``joint_barrier`` and
 ``arm_manipulability`` off).
+
+These are the potentials written the way the paper states them, with vectors and matrices
+(:math:`\bar J\bar J^T`, norms): the independent reference that the constraint objects of
+:mod:`jaxmobman.constraints`, which the controllers run (scalar potentials and hand-derived
+gradients), are tested against (``tests/test_constraints.py``).
 """
 
 from __future__ import annotations
@@ -24,8 +29,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxmobman._util import ordered_sum, perp, safe_div, safe_norm, safe_sqrt
-from jaxmobman.kinematics import ArmTerms, jacobian_bar, manipulability
+from jaxmobman._util import perp, safe_div, safe_norm
+from jaxmobman.kinematics import jacobian_bar, manipulability
 from jaxmobman.robot import Robot
 
 #: Constraint names, in the order of every per-constraint array in the package.
@@ -197,141 +202,3 @@ def indicators(robot: Robot, q: jax.Array, clearance: jax.Array, params: Potenti
     margin = joint_limit_margin(robot, q)
     w = manipulability_indicator(manipulability(robot, q), arm_manipulability(robot, q), params)
     return jnp.stack([jnp.min(clearance), margin[0], margin[1], w])
-
-
-# --------------------------------------------------------------------------------------------------
-# Values and hand-derived gradients in scalar form (the controller's fast path)
-# --------------------------------------------------------------------------------------------------
-
-
-class PotentialTerms(NamedTuple):
-    r"""Every potential, its gradient and the geometry behind the indicators, at one configuration.
-
-    The gradients are derived by hand (checked against ``jax.jacobian`` of :func:`potentials` in
-    the tests). Only their non-zero partials are kept: the obstacle potential depends on (x, y),
-    the bowls on their own joint, and manipulability on (qb1, qb2) only, since
-    :math:`\det(\bar J \bar J^T)` is invariant to the platform pose.
-    """
-
-    p_obstacle: jax.Array  # () P_obs
-    p_joint: tuple[jax.Array, jax.Array]  # bowls on qb1, qb2
-    p_manipulability: jax.Array  # () P_w
-    d_obstacle: tuple[jax.Array, jax.Array]  # dP_obs/dx, dP_obs/dy [1/m * m]
-    d_joint: tuple[jax.Array, jax.Array]  # dP_j/dq_j [1/rad]
-    d_manipulability: tuple[jax.Array, jax.Array]  # dP_w/dqb1, dP_w/dqb2 [1/rad]
-    manipulability: jax.Array  # () w = sqrt(det(J̄ J̄^T))
-    arm_manipulability: jax.Array  # () |w_b| = l1 l2 |sin qb2|
-    clearance: jax.Array  # (K,) [m], FAR where masked
-    normal_x: jax.Array  # (K,) unit vector from each obstacle to O_p, x
-    normal_y: jax.Array  # (K,) ... y
-    slope: jax.Array  # (K,) dφ/dc of each obstacle (<= 0)
-
-    @property
-    def values(self) -> jax.Array:
-        """The four potentials (4,) in the order of :data:`CONSTRAINTS`."""
-        return jnp.stack([self.p_obstacle, self.p_joint[0], self.p_joint[1], self.p_manipulability])
-
-    def gradient(self) -> jax.Array:
-        """Jacobian (4, 7) of the potentials with respect to q, rows in the order of :data:`CONSTRAINTS`."""
-        zero = jnp.zeros_like(self.p_obstacle)
-        rows = [
-            [zero, zero, self.d_obstacle[0], self.d_obstacle[1], zero, zero, zero],
-            [self.d_joint[0], zero, zero, zero, zero, zero, zero],
-            [zero, self.d_joint[1], zero, zero, zero, zero, zero],
-            [self.d_manipulability[0], self.d_manipulability[1], zero, zero, zero, zero, zero],
-        ]
-        return jnp.stack([jnp.stack(r) for r in rows])
-
-
-def _cross(ax, ay, bx, by):
-    return ax * by - ay * bx
-
-
-def potential_terms(
-    robot: Robot,
-    q: jax.Array,
-    arm: ArmTerms,
-    obstacles: jax.Array,
-    mask: jax.Array,
-    params: PotentialParams,
-    floor: float = 0.05,
-    eps: float = 1e-4,
-) -> PotentialTerms:
-    r"""The values of :func:`potentials` with their gradients, written on scalars.
-
-    Manipulability uses the Cauchy-Binet form
-    :math:`\det(\bar J\bar J^T) = \sum_{i<j} (\bar J_{:,i} \times \bar J_{:,j})^2` of the six 2x2
-    minors, which are (with :math:`E = l_1 + l_2`, mount m, heading h, all world-frame vectors)
-    :math:`l_1\times l_2,\ -E\cdot h,\ E\times m,\ -l_2\cdot h,\ l_2\times(m + l_1),\ (m+E)\cdot h`;
-    each minor's derivative follows from :math:`\partial l_i/\partial q = \mathrm{rot}_{90}(l_i)`.
-    The first minor is the arm's own :math:`w_b = l_1 l_2 \sin q_{b2}`.
-    """
-    # Obstacles: P_obs = sum_k phi(c_k), dP/dp = sum_k phi'(c_k) n_k.
-    dx = q[2] - obstacles[:, 0]
-    dy = q[3] - obstacles[:, 1]
-    dist = safe_sqrt(dx * dx + dy * dy)
-    nx, ny = safe_div(dx, dist), safe_div(dy, dist)
-    clearance = jnp.where(mask, dist - robot.platform_radius, FAR)
-    d0 = params.influence
-    x = jnp.maximum(d0 - clearance, 0.0) / d0
-    slope = -(x * x)
-    p_obs = ordered_sum(d0 / 3.0 * x**3)  # fixed order: the same bits in any batch or sharding
-    d_obs = (ordered_sum(slope * nx), ordered_sum(slope * ny))
-
-    p_joint, d_joint = [], []
-    for j in range(2 if params.joint_barrier else 0):
-        # C² barriers: P = phi(q - lo) + phi(hi - q), dP/dq = -x_lo^2 + x_hi^2.
-        dj = params.joint_influence
-        x_lo = jnp.maximum(dj - (q[j] - robot.joint_limits[j, 0]), 0.0) / dj
-        x_hi = jnp.maximum(dj - (robot.joint_limits[j, 1] - q[j]), 0.0) / dj
-        p_joint.append(dj / 3.0 * (x_lo**3 + x_hi**3))
-        d_joint.append(x_hi * x_hi - x_lo * x_lo)
-    for j in range(0 if params.joint_barrier else 2):
-        # Joint-limit bowls (2006 form here): P = s^2 / max(1 - s^2, floor), s = (q - mid) / half.
-        lo, hi = robot.joint_limits[j, 0], robot.joint_limits[j, 1]
-        half = 0.5 * (hi - lo)
-        s = (q[j] - 0.5 * (lo + hi)) / half
-        room = 1.0 - s * s
-        inside = room > floor
-        den = jnp.where(inside, room, floor)  # = max(room, floor), and a safe divisor
-        p_joint.append(s * s / den)
-        d_joint.append(2.0 * s / jnp.where(inside, den * den, floor) / half)
-
-    # Manipulability: the six minors of J̄ and their derivatives in qb1, qb2.
-    hx, hy = arm.c, arm.s
-    ex, ey = arm.l1x + arm.l2x, arm.l1y + arm.l2y
-    e_cross_h, l2_cross_h = _cross(ex, ey, hx, hy), _cross(arm.l2x, arm.l2y, hx, hy)
-    e_dot_m, l2_dot_m = ex * arm.mx + ey * arm.my, arm.l2x * arm.mx + arm.l2y * arm.my
-    l1_dot_l2 = arm.l1x * arm.l2x + arm.l1y * arm.l2y
-    minors = (
-        _cross(arm.l1x, arm.l1y, arm.l2x, arm.l2y),
-        -(ex * hx + ey * hy),
-        _cross(ex, ey, arm.mx, arm.my),
-        -(arm.l2x * hx + arm.l2y * hy),
-        _cross(arm.l2x, arm.l2y, arm.mx + arm.l1x, arm.my + arm.l1y),
-        (arm.mx + ex) * hx + (arm.my + ey) * hy,
-    )
-    d_minors_1 = (0.0, -e_cross_h, -e_dot_m, -l2_cross_h, -l2_dot_m, e_cross_h)
-    d_minors_2 = (l1_dot_l2, -l2_cross_h, -l2_dot_m, -l2_cross_h, -l2_dot_m - l1_dot_l2, l2_cross_h)
-    det = sum(m * m for m in minors)
-    w_arm = minors[0]
-    p_w = -0.5 * jnp.log(det + eps) - 0.5 * jnp.log(w_arm * w_arm + eps)
-    d_det = [2.0 * sum(m * d for m, d in zip(minors, dm)) for dm in (d_minors_1, d_minors_2)]
-    d_w = (
-        -0.5 * d_det[0] / (det + eps),
-        -0.5 * d_det[1] / (det + eps) - w_arm * l1_dot_l2 / (w_arm * w_arm + eps),
-    )
-    return PotentialTerms(
-        p_obstacle=p_obs,
-        p_joint=tuple(p_joint),
-        p_manipulability=p_w,
-        d_obstacle=d_obs,
-        d_joint=tuple(d_joint),
-        d_manipulability=d_w,
-        manipulability=safe_sqrt(det),
-        arm_manipulability=jnp.abs(w_arm),
-        clearance=clearance,
-        normal_x=nx,
-        normal_y=ny,
-        slope=slope,
-    )

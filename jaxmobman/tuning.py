@@ -192,7 +192,7 @@ class Problem:
 
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
     plant: KinematicPlant = dataclasses.field(default_factory=KinematicPlant)
-    priority: tuple[int, ...] = PaperController.priority
+    priority: tuple[int, ...] | None = PaperController.priority
     checkpoint: bool = True
     exact: Any = None  # the controller tuned (any jaxmobman.controllers.Controller); None: PaperController(priority)
 

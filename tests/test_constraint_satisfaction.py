@@ -145,7 +145,8 @@ def test_directional_slowing_keeps_the_motion_along_the_obstacle(x64):
     n_dot_h = jnp.asarray([-1.0])  # straight ahead
     jstar = jm.weighted_pinv(jm.jacobian_bar(robot, q), gains.Mx, gains.pinv_sigma_floor, gains.pinv_damping)
     rows = tuple((jstar[i, 0], jstar[i, 1]) for i in range(4))
-    bounds = controller.input_bounds(jm.constraints.Context(robot, gains, q, clearance, n_dot_h, 1.0, 1.0, None, None))
+    ctx = jm.constraints.make_context(robot, gains, q, jnp.zeros((1, 2)), jnp.ones((1,), bool))
+    bounds = controller.input_bounds(ctx._replace(clearance=clearance, n_dot_h=n_dot_h))
     assert float(bounds[1][2]) == 0.0 and float(bounds[0][2]) == -float(robot.u_max[2])
     ahead = controller.slow_towards_constraints(robot, gains, jnp.asarray([0.3, 0.0]), rows, bounds)
     assert float(jstar[2] @ ahead) <= 1e-12  # no forward platform motion asked by the operator

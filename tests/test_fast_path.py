@@ -13,29 +13,10 @@ import jaxmobman as jm
 from jaxmobman._util import ordered_sum
 from jaxmobman.control import ReferenceController
 from jaxmobman.kinematics import arm_terms, jbar_columns, weighted_pinv_rows
-from jaxmobman.potentials import PotentialParams, arm_manipulability, potential_terms, potentials
 from jaxmobman.scenario import GeneratorConfig
 from jaxmobman.sweep import load_sweep
 
 PLANT = jm.KinematicPlant()
-
-
-@pytest.mark.parametrize("joint_barrier", [True, False], ids=["barrier", "bowl"])
-def test_hand_derived_potential_gradients_match_autodiff(x64, rng, joint_barrier):
-    robot = jm.Robot(arm_mount=(0.2, -0.05))
-    params = PotentialParams(jnp.asarray(0.6), jnp.asarray(0.55), joint_barrier)
-    for _ in range(30):
-        q = rng.uniform(-2.6, 2.6, 7)  # some beyond the joint limits (the bowl's floor branch)
-        q[2:4] = rng.uniform(-1, 1, 2)
-        q = jnp.asarray(q)
-        obstacles = jnp.asarray(rng.uniform(-1.2, 1.2, (5, 2)))
-        mask = jnp.asarray(rng.uniform(size=5) < 0.8)
-        terms = potential_terms(robot, q, arm_terms(robot, q), obstacles, mask, params)
-        np.testing.assert_allclose(terms.values, potentials(robot, q, obstacles, mask, params), rtol=1e-12, atol=1e-12)
-        jac = jax.jacobian(potentials, argnums=1)(robot, q, obstacles, mask, params)
-        np.testing.assert_allclose(terms.gradient(), jac, rtol=1e-9, atol=1e-10)
-        np.testing.assert_allclose(terms.manipulability, jm.manipulability(robot, q), rtol=1e-12)
-        np.testing.assert_allclose(terms.arm_manipulability, arm_manipulability(robot, q), rtol=1e-10, atol=1e-14)
 
 
 def test_scalar_pinv_equals_matrix_pinv(x64, rng):

@@ -61,6 +61,8 @@ class Params:
         on = [name for name, value in controller.fixes().items() if value]
         if on:
             raise ValueError(f"the NumPy baseline is the 2006 form: {on} must be off (PaperController.original())")
+        if controller.extra_constraints:
+            raise ValueError("the NumPy baseline has the paper's four constraints only (no extra_constraints)")
         g = {k: np.asarray(v, dtype) for k, v in gains.to_dict().items()}
         return cls(
             l1=float(robot.link_lengths[0]),
@@ -80,7 +82,7 @@ class Params:
             ki=plant.ki,
             accel_headroom=plant.accel_headroom,
             drive_headroom=plant.drive_headroom,
-            priority=tuple(controller.priority),
+            priority=controller.priority_order,
             dtype=dtype,
         )
 

@@ -1,19 +1,26 @@
-"""Secondary constraints as objects: indicator, thresholds and velocity damper (one file each).
+"""Secondary constraints as objects: indicator, thresholds, potential and gradient, velocity damper
+(one file each).
 
 ``DEFAULT_CONSTRAINTS`` are the paper's four, in the order of
 :data:`jaxmobman.potentials.CONSTRAINTS`: obstacle, the two joint limits, manipulability.
 A user's constraint is any object with the :class:`Constraint` protocol's ``name``,
-``indicator``, ``thresholds`` and ``damper``.
+``indicator``, ``thresholds``, ``damper``, ``potential`` and ``gradient`` (a whole-body QP reads
+the first four only).
 """
 
 from jaxmobman.constraints.base import (
+    FAR,
+    METHODS,
     Bounds,
     Constraint,
     Context,
+    check,
     indicators,
     input_bounds,
     intersect,
+    make_context,
     names,
+    potentials,
     thresholds,
     unbounded,
 )
@@ -31,16 +38,21 @@ DEFAULT_CONSTRAINTS = (
 
 __all__ = [
     "DEFAULT_CONSTRAINTS",
+    "FAR",
+    "METHODS",
     "Bounds",
     "Constraint",
     "Context",
     "JointLimitConstraint",
     "ManipulabilityConstraint",
     "ObstacleConstraint",
+    "check",
     "indicators",
     "input_bounds",
     "intersect",
+    "make_context",
     "names",
+    "potentials",
     "thresholds",
     "unbounded",
 ]

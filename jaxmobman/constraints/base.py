@@ -1,15 +1,22 @@
 r"""What every secondary constraint provides, and what it reads at one configuration.
 
-A constraint is an object with a ``name``, an ``indicator`` (a scalar, low on the dangerous
-side), activation and deactivation ``thresholds`` (for the paper's arbitration, and the
-distance at which a whole-body QP's damper engages), and a ``damper``: the bounds it puts on the
-control inputs :math:`u = [\dot q_{b1}, \dot q_{b2}, v, \omega]` this period. For this robot
-every damper bounds one input (the platform's obstacle clearance rate is :math:`-(n \cdot h)\,v`,
-O_p being the disc's centre; a joint's margin rate is its own rate), so a set of constraints
-gives a box on u: the form :func:`jaxmobman.qp.solve_box_qp` solves.
+A constraint is an object with a ``name`` and, at a :class:`Context`:
 
-The potentials and their gradients (the paper's redundancy term) are still in
-:mod:`jaxmobman.potentials`, for the four built-in constraints in their fixed order.
+- an ``indicator`` (a scalar, low on the dangerous side) and activation and deactivation
+  ``thresholds``, for the paper's arbitration (and the distance at which a whole-body QP's
+  damper engages);
+- a ``potential`` P(q) to be minimised through the redundancy (paper section 3) and its
+  hand-derived ``gradient`` :math:`\partial P/\partial q` (7 partials; ``tests/test_constraints.py``
+  checks every constraint's against ``jax.grad`` of its potential);
+- a ``damper``: the bounds it puts on the control inputs :math:`u = [\dot q_{b1}, \dot q_{b2}, v,
+  \omega]` this period. For this robot every damper bounds one input (the platform's obstacle
+  clearance rate is :math:`-(n \cdot h)\,v`, O_p being the disc's centre; a joint's margin rate is
+  its own rate), so a set of constraints gives a box on u: the form
+  :func:`jaxmobman.qp.solve_box_qp` solves.
+
+:func:`make_context` computes the context once per control step, from q alone, so it can be
+differentiated (the reference form of the control law takes ``jax.jacobian`` of the potentials
+through it).
 """
 
 from __future__ import annotations
@@ -19,6 +26,9 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import jax
 import jax.numpy as jnp
 
+from jaxmobman._util import safe_div, safe_sqrt
+from jaxmobman.kinematics import ArmTerms, arm_terms, manipulability_minors
+from jaxmobman.potentials import FAR
 from jaxmobman.robot import Robot
 
 
@@ -28,12 +38,44 @@ class Context(NamedTuple):
     robot: Robot
     gains: Any  # jaxmobman.Gains
     q: jax.Array  # (7,) measured configuration
-    clearance: jax.Array  # (K,) [m] platform clearance to each obstacle (large where masked)
+    clearance: jax.Array  # (K,) [m] platform clearance to each obstacle (FAR where masked)
     n_dot_h: jax.Array  # (K,) each obstacle's unit normal (obstacle -> O_p) dotted with the heading
     manipulability: jax.Array  # () w = sqrt(det(J̄ J̄ᵀ))
     arm_manipulability: jax.Array  # () |w_b| = l1 l2 |sin qb2|
     obstacles: jax.Array  # (K, 2) [m] point obstacles
     mask: jax.Array  # (K,) bool, which of them exist
+    arm: ArmTerms  # the trigonometric terms of q
+    normal_x: jax.Array  # (K,) unit vector from each obstacle to O_p, x (0 where they coincide)
+    normal_y: jax.Array  # (K,) ... y
+
+
+def make_context(
+    robot: Robot, gains, q: jax.Array, obstacles: jax.Array, mask: jax.Array, arm: ArmTerms | None = None
+) -> Context:
+    """The :class:`Context` at configuration ``q`` (7,) (``arm``: :func:`~jaxmobman.kinematics.arm_terms`
+    of q when the caller has it), written on scalars and differentiable in q."""
+    arm = arm_terms(robot, q) if arm is None else arm
+    dx = q[2] - obstacles[:, 0]
+    dy = q[3] - obstacles[:, 1]
+    dist = safe_sqrt(dx * dx + dy * dy)
+    nx, ny = safe_div(dx, dist), safe_div(dy, dist)
+    clearance = jnp.where(mask, dist - robot.platform_radius, FAR)
+    minors = manipulability_minors(arm).minors
+    det = sum(m * m for m in minors)
+    return Context(
+        robot=robot,
+        gains=gains,
+        q=q,
+        clearance=clearance,
+        n_dot_h=nx * arm.c + ny * arm.s,
+        manipulability=safe_sqrt(det),
+        arm_manipulability=jnp.abs(minors[0]),
+        obstacles=obstacles,
+        mask=mask,
+        arm=arm,
+        normal_x=nx,
+        normal_y=ny,
+    )
 
 
 class Bounds(NamedTuple):
@@ -59,6 +101,17 @@ class Constraint(Protocol):
     def damper(self, ctx: Context) -> Bounds | None:
         """The bounds this constraint puts on u this period, or None for none."""
 
+    def potential(self, ctx: Context) -> jax.Array:
+        """() the potential P(q) the redundancy term descends while the constraint is active."""
+
+    def gradient(self, ctx: Context) -> tuple | jax.Array:
+        """The 7 partials dP/dq of :meth:`potential`, derived by hand: a tuple (the Python number
+        0.0 for a partial known to be zero, which the fast form then skips) or a (7,) array."""
+
+
+#: The methods the paper's controller reads; a whole-body QP needs the first three only.
+METHODS = ("indicator", "thresholds", "damper", "potential", "gradient")
+
 
 def unbounded(robot: Robot) -> Bounds:
     """The rated speeds: ``-u_max <= u <= u_max``."""
@@ -78,6 +131,25 @@ def intersect(robot: Robot, dampers: list[Bounds | None]) -> Bounds:
 def input_bounds(constraints, ctx: Context) -> Bounds:
     """The rated speeds narrowed by the dampers of ``constraints`` at ``ctx``."""
     return intersect(ctx.robot, [c.damper(ctx) for c in constraints])
+
+
+def potentials(constraints, ctx: Context) -> jax.Array:
+    """(C,) every constraint's potential, in the order of ``constraints``."""
+    return jnp.stack([c.potential(ctx) for c in constraints])
+
+
+def check(owner: str, constraints, methods: tuple[str, ...] = METHODS) -> tuple[str, ...]:
+    """The constraints' names, after checking each has ``methods``; ValueError naming what lacks."""
+    out = names(constraints)
+    if not constraints:
+        raise ValueError(f"{owner}.constraints: expected at least one constraint (the default one last)")
+    for c in constraints:
+        for method in methods:
+            if not callable(getattr(c, method, None)):
+                raise ValueError(
+                    f"{owner}.constraints: {c!r} has no method {method!r} (jaxmobman.constraints.Constraint)"
+                )
+    return out
 
 
 def indicators(constraints, ctx: Context) -> jax.Array:

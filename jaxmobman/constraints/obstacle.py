@@ -7,7 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxmobman._util import safe_div
+from jaxmobman._util import ordered_sum, safe_div
 from jaxmobman.constraints.base import Bounds, Context
 from jaxmobman.setpoint import approach_ramp
 
@@ -22,6 +22,12 @@ class ObstacleConstraint:
     :math:`v \le u_{max,v}\,\rho(c_k)/|n_k\cdot h|` for each obstacle ahead (:math:`n_k\cdot h < 0`)
     and :math:`v \ge -u_{max,v}\,\rho(c_k)/|n_k\cdot h|` behind: the velocity damper of whole-body
     QP controllers, :math:`\dot c_k \ge -u_{max,v}\,\rho(c_k)`.
+
+    Potential: the low-obstacle repulsion :math:`P_{obs} = \sum_k \varphi(c_k)` of the platform
+    centre, :math:`\varphi` the C² barrier of :func:`~jaxmobman.potentials.obstacle_barrier`
+    (influence ``Gains.obstacle_influence``); its gradient
+    :math:`\partial P/\partial(x, y) = \sum_k \varphi'(c_k)\,n_k`. :meth:`slopes` gives the
+    :math:`\varphi'(c_k)` the paper's tangential component is made of.
     """
 
     name: str = "obstacle"
@@ -45,3 +51,20 @@ class ObstacleConstraint:
         return Bounds(
             jnp.stack([-u_max[0], -u_max[1], v_lo, -u_max[3]]), jnp.stack([u_max[0], u_max[1], v_hi, u_max[3]])
         )
+
+    def _x(self, ctx: Context) -> jax.Array:
+        d0 = ctx.gains.obstacle_influence
+        return jnp.maximum(d0 - ctx.clearance, 0.0) / d0  # (K,) depth into the influence, in [0, 1]
+
+    def potential(self, ctx: Context) -> jax.Array:
+        d0 = ctx.gains.obstacle_influence
+        return ordered_sum(d0 / 3.0 * self._x(ctx) ** 3)  # fixed order: the same bits in any batch or sharding
+
+    def slopes(self, ctx: Context) -> jax.Array:
+        """(K,) :math:`\\varphi'(c_k) = -x_k^2 \\le 0`, zero beyond the influence and where masked."""
+        x = self._x(ctx)
+        return -(x * x)
+
+    def gradient(self, ctx: Context) -> tuple:
+        slope = self.slopes(ctx)
+        return (0.0, 0.0, ordered_sum(slope * ctx.normal_x), ordered_sum(slope * ctx.normal_y), 0.0, 0.0, 0.0)

@@ -50,10 +50,10 @@ import jax.numpy as jnp
 from jaxmobman import constraints as cons
 from jaxmobman import qp, setpoint
 from jaxmobman._util import safe_div, safe_norm
-from jaxmobman.constraints import DEFAULT_CONSTRAINTS, Bounds, Context
+from jaxmobman.constraints import DEFAULT_CONSTRAINTS, Bounds, make_context
 from jaxmobman.control import ControllerState, ControlOutput, Gains, PaperController
 from jaxmobman.kinematics import ArmTerms, arm_terms, end_effector, end_effector_xy, jbar_columns, weighted_pinv_rows
-from jaxmobman.potentials import potential_terms
+from jaxmobman.linalg import is_zero, project_inputs
 from jaxmobman.robot import Robot
 
 
@@ -120,25 +120,13 @@ class QPState(NamedTuple):
     u_prev: jax.Array  # (4,) command sent at the previous step (0 at rest)
 
 
-def _context(robot, gains, q, arm, obstacles, mask):
-    """The potentials' terms and the constraints' context at q (fast scalar form)."""
-    params = gains.potential_params(joint_barrier=True, arm_manipulability=True)
-    terms = potential_terms(robot, q, arm, obstacles, mask, params)
-    n_dot_h = terms.normal_x * arm.c + terms.normal_y * arm.s
-    ctx = Context(
-        robot, gains, q, terms.clearance, n_dot_h, terms.manipulability, terms.arm_manipulability, obstacles, mask
-    )
-    return terms, ctx
-
-
 def _check_constraints(owner: str, items) -> None:
-    cons.names(items)
-    for c in items:
-        for method in ("indicator", "thresholds", "damper"):
-            if not callable(getattr(c, method, None)):
-                raise ValueError(
-                    f"{owner}.constraints: {c!r} has no method {method!r} (jaxmobman.constraints.Constraint)"
-                )
+    cons.check(owner, items, ("indicator", "thresholds", "damper"))
+    if not callable(getattr(items[-1], "gradient", None)):
+        raise ValueError(
+            f"{owner}.constraints: the last (default) constraint {items[-1]!r} has no method 'gradient': "
+            "the QP's objective descends its potential"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,7 +135,8 @@ class WholeBodyQP:
 
     Attributes:
       constraints: the constraints whose dampers bound the inputs and whose indicators the
-        trajectory records, the default one (manipulability, no damper) last.
+        trajectory records, the default one (manipulability, no damper) last: the objective
+        descends its potential (Holistic's manipulability term).
       iterations: interior-point iterations per step (static).
     """
 
@@ -171,7 +160,7 @@ class WholeBodyQP:
         arm = self.measure(robot, q) if arm is None else arm
         xi = jnp.stack(end_effector_xy(q, arm))
         cols = jbar_columns(arm)
-        terms, ctx = _context(robot, gains, q, arm, obstacles, mask)
+        ctx = make_context(robot, gains, q, obstacles, mask, arm)
         ind = cons.indicators(self.constraints, ctx)
         on, _ = cons.thresholds(self.constraints, gains)
         dampers = cons.input_bounds(self.constraints, ctx)
@@ -196,9 +185,10 @@ class WholeBodyQP:
         filt = setpoint.step(state.filter, xi_dot_cmd, k_f, gains.xi_ddot_max, gains.tau_min, dt)
         nu = filt.xi_dot_f + gains.W * (state.filter.xi_ref - xi)
 
-        # Holistic's manipulability objective: the descent of P_w (which depends on qb1, qb2 only).
-        dm = terms.d_manipulability
-        preferred = jnp.stack([-gains.K[0] * dm[0], -gains.K[1] * dm[1], zero, zero])
+        # Holistic's manipulability objective: the descent -K ∇ᵀP S of the default constraint's
+        # potential (P_w, which depends on qb1, qb2 only).
+        grad = project_inputs(self.constraints[-1].gradient(ctx), robot, arm)
+        preferred = jnp.stack([zero if is_zero(g) else -gains.K[i] * g for i, g in enumerate(grad)])
         sol = solve_task_qp(robot, gains, cols, nu, preferred, dampers, state.u_prev, dt, self.iterations)
         active = engaged_constraint(ind, on)
         n = ind.shape[0]
@@ -216,7 +206,7 @@ class WholeBodyQP:
             potential=zero,
             potentials=jnp.zeros((n,), zero.dtype),
             indicators=ind,
-            clearance=jnp.min(terms.clearance),
+            clearance=jnp.min(ctx.clearance),
             xi=xi,
             xi_ref=state.filter.xi_ref,
             xi_dot_f=filt.xi_dot_f,
@@ -269,13 +259,13 @@ class PaperQP:
         law = self.paper.law_terms(robot, gains, state, q, xi_dot_cmd, obstacles, mask, dt, arm)
         paper_state, out = self.paper._finish(robot, gains, state, law, dt)
         preferred = out.u_p + out.alpha * out.u_red  # the paper's command before its guards
-        nu = law.filter.xi_dot_f + gains.W * (state.filter.xi_ref - law.xi)
+        nu = law.nu
         # The paper's damped bounds are the constraints' dampers (when its slowing is on, as by
         # default; otherwise they are computed here): the QP always enforces them.
         if self.paper.directional_slowing or self.paper.damped_alpha:
             dampers = Bounds(*law.bounds)
         else:
-            dampers = cons.input_bounds(self.constraints, _context(robot, gains, q, arm, obstacles, mask)[1])
+            dampers = cons.input_bounds(self.constraints, make_context(robot, gains, q, obstacles, mask, arm))
         sol = solve_task_qp(robot, gains, jbar_columns(arm), nu, preferred, dampers, state.u_prev, dt, self.iterations)
         out = out._replace(
             u=sol.u,

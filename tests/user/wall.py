@@ -1,8 +1,12 @@
 """A user's constraint and controller, defined outside the package (used by tests/test_testbed.py).
 
 ``WallConstraint``: the platform disc must stay west of a wall at x = ``wall_x``. Its indicator
-is the disc's distance to the wall; its damper bounds the platform's eastward speed
-v cos(theta) by the same linear ramp as the package's obstacle damper.
+is the disc's distance c to the wall; its damper bounds the platform's eastward speed
+v cos(theta) by the same linear ramp as the package's obstacle damper; its potential is the
+package's obstacle barrier of c, whose gradient has the one partial dP/dx = -phi'(c).
+
+``controller`` is the whole-body QP with the wall, ``paper`` the paper's controller arbitrating it
+with its own four.
 """
 
 import dataclasses
@@ -10,7 +14,8 @@ import dataclasses
 import jax.numpy as jnp
 
 from jaxmobman.constraints import DEFAULT_CONSTRAINTS, Bounds
-from jaxmobman.controllers import WholeBodyQP
+from jaxmobman.controllers import PaperController, WholeBodyQP
+from jaxmobman.potentials import obstacle_barrier
 from jaxmobman.setpoint import approach_ramp
 
 
@@ -38,6 +43,15 @@ class WallConstraint:
             jnp.stack([robot.u_max[0], robot.u_max[1], v_hi, robot.u_max[3]]),
         )
 
+    def potential(self, ctx):
+        return obstacle_barrier(self.indicator(ctx), ctx.gains.obstacle_influence)
+
+    def gradient(self, ctx):
+        d0 = ctx.gains.obstacle_influence
+        depth = jnp.maximum(d0 - self.indicator(ctx), 0.0) / d0  # phi'(c) = -depth^2, dc/dx = -1
+        return (0.0, 0.0, depth * depth, 0.0, 0.0, 0.0, 0.0)
+
 
 # The wall before manipulability, which stays the default (last) constraint.
 controller = WholeBodyQP(constraints=(*DEFAULT_CONSTRAINTS[:3], WallConstraint(), DEFAULT_CONSTRAINTS[3]))
+paper = PaperController(extra_constraints=(WallConstraint(),))
