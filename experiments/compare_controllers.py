@@ -37,9 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.n < 1 or args.horizon < 1 or min(args.factorial_n, args.hard_n, args.mujoco_n) < 0:
         parser.error("--n and --horizon must be >= 1; --factorial-n, --hard-n and --mujoco-n >= 0")
 
-    from jaxmobman.cli import configure_host_devices
+    from jaxmobman.cli import configure_runtime
 
-    configure_host_devices()
+    configure_runtime()
     import matplotlib
 
     matplotlib.use("Agg")

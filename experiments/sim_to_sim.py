@@ -38,11 +38,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.n < 1 or args.horizon < 2:
         parser.error(f"--n {args.n} / --horizon {args.horizon}: expected n >= 1 and horizon >= 2")
 
-    from jaxmobman.cli import configure_host_devices, configure_xla_for_mjx
+    from jaxmobman.cli import configure_runtime, configure_xla_for_mjx
 
     if "mjx" in tiers:
         configure_xla_for_mjx()
-    configure_host_devices()
+    configure_runtime()
     import jax
     import numpy as np
 

@@ -33,9 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--validate-every", type=int, default=10)
     args = parser.parse_args(argv)
 
-    from jaxmobman.cli import configure_host_devices
+    from jaxmobman.cli import configure_runtime
 
-    configure_host_devices()
+    configure_runtime()
     from jaxmobman.tuning import compare_methods, format_comparison
 
     kwargs = {k: v for k, v in vars(args).items() if k != "out"}

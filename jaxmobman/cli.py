@@ -76,6 +76,32 @@ def configure_host_devices(count: int | None = None) -> int | None:
     return count
 
 
+def _configure_compile_cache(parser, args) -> None:
+    from jaxmobman import compile_cache
+
+    if args.no_compile_cache:
+        if args.compile_cache is not None:
+            parser.error("--compile-cache and --no-compile-cache: give one of them")
+        compile_cache.disable()
+        return
+    if args.command == "bench" and args.compile_cache is None:
+        compile_cache.disable()  # its compile times are compile times, not cache loads
+        return
+    folder = compile_cache.enable(args.compile_cache)
+    if folder is None and args.compile_cache is not None:
+        parser.error(f"--compile-cache {args.compile_cache}: cannot write there")
+
+
+def configure_runtime() -> None:
+    """What every command sets before JAX starts, for a notebook or a script: one device per core
+    (:func:`configure_host_devices`) and the persistent compilation cache
+    (:func:`jaxmobman.compile_cache.enable`)."""
+    from jaxmobman import compile_cache
+
+    configure_host_devices()
+    compile_cache.enable()
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jaxmobman.plants import TIERS
 
@@ -85,9 +111,20 @@ def build_parser() -> argparse.ArgumentParser:
         "controller of Padois, Fourquet & Chiron (2006).",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    cache = common.add_argument_group("compilation cache")
+    cache.add_argument(
+        "--compile-cache",
+        metavar="DIR",
+        default=None,
+        help="keep compiled programs in DIR (default: $JAXMOBMAN_COMPILE_CACHE, else ~/.cache/jaxmobman/xla), so "
+        "the next run of the same work skips compilation; bench compiles afresh unless this is given",
+    )
+    cache.add_argument("--no-compile-cache", action="store_true", help="compile afresh and keep nothing")
 
     sw = sub.add_parser(
         "sweep",
+        parents=[common],
         help="batched evaluation sweep over random (or recorded) scenarios",
         description="Run N scenarios closed loop and write DIR/summary.json and DIR/metrics.npz.",
     )
@@ -142,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser(
         "reproduce",
+        parents=[common],
         help="the paper's teleoperation figures (Figs. 4 and 5)",
         description="Run the scripted mission and write speed_setpoint.png, planar_view.png, "
         "constraints.png and trajectory.npz.",
@@ -152,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tn = sub.add_parser(
         "tune",
+        parents=[common],
         help="tune W, K and alpha_max by gradients through whole rollouts (or CMA-ES / random search)",
         description="Tune the gains on a training set of random scenarios, keep the best on a validation "
         "set, and evaluate them on a held-out set: writes DIR/gains.json and DIR/history.json as it goes, "
@@ -184,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = sub.add_parser(
         "bench",
+        parents=[common],
         help="throughput of the batched rollout vs NumPy and a Python loop (jaxmobman/bench/throughput.py)",
         description="Measure jaxmobman's batched rollout, the same controller in vectorised NumPy "
         "(scalar-unrolled and matrix forms) and a per-step Python loop side by side, and the peak "
@@ -197,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tp = sub.add_parser(
         "teleop",
+        parents=[common],
         help="drive the simulated robot live from a joystick in the browser",
         description="Serve a page with a virtual joystick (mouse, touch, arrow keys or a gamepad) and a live "
         "top view; each browser tab drives its own robot at the control period. Record writes the session "
@@ -270,6 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "tier", None) == "mjx":
         configure_xla_for_mjx()
+    _configure_compile_cache(parser, args)
     if args.command == "teleop":
         configure_host_devices(1)  # one robot: one device, the other cores serve the page and the physics
         return _teleop(parser, args)

@@ -1,3 +1,9 @@
+import os
+
+# Hermetic tests: no persistent compilation cache (in this process and in every command a test
+# starts) unless the runner asks for one; tests/test_compile_cache.py names its own folders.
+os.environ.setdefault("JAXMOBMAN_COMPILE_CACHE", "off")
+
 import jax
 import numpy as np
 import pytest

@@ -94,9 +94,10 @@ def test_a_user_constraint_is_kept_and_named():
     assert jm.controllers.constraint_names(wall.controller)[3] == "wall"
 
 
-def test_a_user_controller_runs_through_jaxmobman_sweep(tmp_path):
+@pytest.mark.parametrize("attribute", ["controller", "paper"])  # the QP, and the paper's arbitration with the wall
+def test_a_user_controller_runs_through_jaxmobman_sweep(tmp_path, attribute):
     out = tmp_path / "sweep"
-    spec = f"{Path(wall.__file__)}:controller"
+    spec = f"{Path(wall.__file__)}:{attribute}"
     assert main(["sweep", "--n", "4", "--horizon", "80", "--controller", spec, "--out", str(out), "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["controller"]["constraints"][3] == "wall"
