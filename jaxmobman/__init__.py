@@ -7,15 +7,9 @@ Data flow: robot + scenario -> controller -> plant -> rollout -> metrics -> loss
 from jaxmobman import constraints, controllers
 from jaxmobman.arbitration import ArbitrationState
 from jaxmobman.closed_loop import Trajectory, batch_rollout, map_chunks, rollout
-from jaxmobman.control import (
-    FIXES,
-    ControllerState,
-    ControlOutput,
-    Gains,
-    PaperController,
-    alpha_scale,
-)
+from jaxmobman.control import ControllerState, ControlOutput, Gains, alpha_scale
 from jaxmobman.controllers import CONTROLLERS, Controller, PaperQP, WholeBodyQP, load_controller, make_controller
+from jaxmobman.controllers.paper import FIXES, PaperController
 from jaxmobman.kinematics import (
     end_effector,
     input_matrix,

@@ -1,6 +1,6 @@
 """The ablation study of the controller's fixes: each alone, all together, all but one, on the same scenarios.
 
-:data:`~jaxmobman.control.FIXES` names the switches of :class:`~jaxmobman.control.PaperController`
+:data:`~jaxmobman.controllers.paper.FIXES` names the switches of :class:`~jaxmobman.controllers.paper.PaperController`
 that change how the paper's scheme keeps its constraints. :func:`run_ablation` runs one sweep per
 variant over the *same* scenarios (same seed, so every difference is the controller's):
 
@@ -24,7 +24,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from jaxmobman._util import atomic_write
-from jaxmobman.control import FIXES, Gains, PaperController
+from jaxmobman.control import Gains
+from jaxmobman.controllers.paper import FIXES, PaperController
 from jaxmobman.scenario import GeneratorConfig
 from jaxmobman.sweep import SweepConfig, factorial_sweep, finished_or_run
 

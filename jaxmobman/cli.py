@@ -398,8 +398,8 @@ def _load_gains(parser, path):
 
 
 def _controller_flags(sub) -> None:
-    from jaxmobman.control import FIXES
     from jaxmobman.controllers import CONTROLLERS
+    from jaxmobman.controllers.paper import FIXES
 
     sub.add_argument(
         "--controller",

@@ -131,7 +131,7 @@ def rollout(plant, controller: Controller, robot: Robot, gains: Gains, scenario:
         :class:`~jaxmobman.plants.KinematicPlant`; a physical plant must model ``robot``
         (:func:`~jaxmobman.plants.check_robot`, ValueError otherwise).
       controller: a :class:`~jaxmobman.controllers.Controller` (static), e.g.
-        :class:`~jaxmobman.control.PaperController`.
+        :class:`~jaxmobman.controllers.paper.PaperController`.
       robot, gains: traced parameters; gradients flow into them.
       scenario: one scenario (no batch axis).
     """

@@ -9,8 +9,9 @@ import numpy as np
 
 from jaxmobman._util import atomic_write
 from jaxmobman.closed_loop import rollout
-from jaxmobman.control import Gains, PaperController
+from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
+from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import scenario_metrics
 from jaxmobman.plants import KinematicPlant
 from jaxmobman.robot import Robot

@@ -26,7 +26,7 @@ The gain :math:`K_f \in (0, 1]` sets the maximum operational speed on line
 (obstacle, joint limits) rises, so the operator is slowed in favour of the constraint (the 2006
 form). With the controller's ``directional_slowing`` the safety constraints act on the set-point's
 direction instead (:func:`approach_ramp`, :func:`set_rate`,
-:meth:`~jaxmobman.control.PaperController.slow_towards_constraints`): only the part of the
+:meth:`~jaxmobman.controllers.paper.PaperController.slow_towards_constraints`): only the part of the
 operator's motion that drives into a constraint is slowed, down to zero at its stop margin, and
 :math:`K_f` keeps the :math:`\alpha` slowing alone.
 """

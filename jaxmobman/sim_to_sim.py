@@ -29,8 +29,9 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxmobman.closed_loop import _rollout, map_chunks
-from jaxmobman.control import Gains, PaperController
+from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names
+from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import scenario_metrics, summarize
 from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.robot import Robot

@@ -26,8 +26,9 @@ import numpy as np
 from jaxmobman import folder_lock
 from jaxmobman._util import atomic_write, format_rate
 from jaxmobman.closed_loop import _rollout, _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
-from jaxmobman.control import Gains, PaperController
+from jaxmobman.control import Gains
 from jaxmobman.controllers import Controller, check_controller, constraint_names, controller_record
+from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import Metrics, format_summary, scenario_metrics, summarize
 from jaxmobman.plants import MJX_MAX_PER_DEVICE, make_plant
 from jaxmobman.robot import Robot

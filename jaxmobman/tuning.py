@@ -56,8 +56,9 @@ import optax
 
 from jaxmobman._util import atomic_write, ordered_mean, ordered_sum, safe_norm
 from jaxmobman.closed_loop import Trajectory, _rollout, map_chunks
-from jaxmobman.control import Gains, PaperController
+from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
+from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import scenario_metrics, summarize
 from jaxmobman.plants import KinematicPlant
 from jaxmobman.robot import Robot

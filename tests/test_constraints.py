@@ -10,7 +10,7 @@ from user import wall  # a user's constraint, defined outside the package (tests
 import jaxmobman as jm
 from jaxmobman import constraints
 from jaxmobman.constraints import JointLimitConstraint, ManipulabilityConstraint, ObstacleConstraint, make_context
-from jaxmobman.control import ReferenceController
+from jaxmobman.controllers.paper import ReferenceController
 from jaxmobman.potentials import PotentialParams, arm_manipulability, potentials
 
 EVERY_CONSTRAINT = [
@@ -131,3 +131,13 @@ def test_constraint_sets_and_priorities_are_checked_by_name():
     jm.WholeBodyQP(constraints=(NoPotential(), ManipulabilityConstraint()))  # a QP needs no potential...
     with pytest.raises(ValueError, match="no method 'gradient'"):
         jm.WholeBodyQP(constraints=(ManipulabilityConstraint(), NoPotential()))  # ...but its default one does
+
+
+def test_the_paper_controller_is_importable_from_its_old_home():
+    from jaxmobman import control
+    from jaxmobman.controllers import paper
+
+    assert control.PaperController is paper.PaperController is jm.PaperController
+    assert control.ReferenceController is ReferenceController and control.FIXES is jm.FIXES
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        control.Nope  # noqa: B018

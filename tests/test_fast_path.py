@@ -11,7 +11,7 @@ import pytest
 
 import jaxmobman as jm
 from jaxmobman._util import ordered_sum
-from jaxmobman.control import ReferenceController
+from jaxmobman.controllers.paper import ReferenceController
 from jaxmobman.kinematics import arm_terms, jbar_columns, weighted_pinv_rows
 from jaxmobman.scenario import GeneratorConfig
 from jaxmobman.sweep import load_sweep

@@ -19,7 +19,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from jaxmobman.control import PaperController
+from jaxmobman.controllers.paper import PaperController
 from jaxmobman.controllers.protocol import Controller, check_controller, constraint_names
 from jaxmobman.controllers.qp import PaperQP, QPState, WholeBodyQP, solve_task_qp
 

@@ -51,7 +51,8 @@ from jaxmobman import constraints as cons
 from jaxmobman import qp, setpoint
 from jaxmobman._util import safe_div, safe_norm
 from jaxmobman.constraints import DEFAULT_CONSTRAINTS, Bounds, make_context
-from jaxmobman.control import ControllerState, ControlOutput, Gains, PaperController
+from jaxmobman.control import ControllerState, ControlOutput, Gains
+from jaxmobman.controllers.paper import PaperController
 from jaxmobman.kinematics import ArmTerms, arm_terms, end_effector, end_effector_xy, jbar_columns, weighted_pinv_rows
 from jaxmobman.linalg import is_zero, project_inputs
 from jaxmobman.robot import Robot

@@ -20,8 +20,9 @@ import numpy as np
 
 from jaxmobman._util import float_dtype
 from jaxmobman.closed_loop import closed_loop_step, init_carry
-from jaxmobman.control import Gains, PaperController
+from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names
+from jaxmobman.controllers.paper import PaperController
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import Scenario, paper_scenario, save_scenarios
 from jaxmobman.teleop.protocol import PICK_RADIUS
