@@ -174,6 +174,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="run only part I of P (chunks I, I+P, ...) into a shared --out: one part per host; the part "
         "that completes the set writes the results (default 0/1, everything)",
     )
+    dist = sw.add_argument_group("several processes or hosts (jax.distributed; no shared file system needed)")
+    dist.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a jax.distributed job whose coordinator, size and rank the cluster environment gives "
+        "(SLURM, Open MPI, ...); process 0 writes the results",
+    )
+    dist.add_argument("--coordinator", metavar="HOST:PORT", default=None, help="the job's coordinator (process 0's)")
+    dist.add_argument("--num-processes", type=_positive_int("--num-processes"), default=None, help="processes")
+    dist.add_argument("--process-id", type=int, default=None, help="this process, 0 to --num-processes - 1")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     _controller_flags(sw)
 
@@ -317,6 +327,19 @@ def main(argv: list[str] | None = None) -> int:
         return _teleop(parser, args)
     configure_host_devices()
     if args.command == "sweep":
+        args.collective = False
+        if args.distributed or any(
+            getattr(args, k) is not None for k in ("coordinator", "num_processes", "process_id")
+        ):
+            if args.part != (0, 1):
+                parser.error("--part and the distributed flags: give one of them (a job's processes are its parts)")
+            from jaxmobman import distributed
+
+            try:
+                args.part = distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+            except ValueError as exc:
+                parser.error(str(exc))
+            args.collective = True
         return _sweep(parser, args)
     if args.command == "bench":
         return _bench(parser, args)
@@ -496,10 +519,11 @@ def _sweep(parser, args) -> int:
             progress=not args.no_progress,
             part=args.part,
             controller=controller,
+            collective=args.collective,
         )
     except ValueError as exc:
         parser.error(str(exc))
-    if summary is None:  # a part finished before the others
+    if summary is None:  # a part finished before the others, or a process of a job other than 0
         return 0
     if args.save_scenarios:
         import jax
@@ -509,9 +533,12 @@ def _sweep(parser, args) -> int:
         sc = scenarios[:n] if scenarios is not None else random_scenarios(jax.random.key(args.seed), n, generator)
         save_scenarios(args.save_scenarios, sc)
     print(format_summary(summary))
+    processes = summary.get("processes", 1)
     print(
-        f"{summary['env_steps']:,} control steps in {summary['wall_s']:.1f} s on {summary['devices']} device(s); "
-        f"{format_rate(summary['env_steps_per_s'])} {'after the first chunk' if summary['steady'] else 'overall'}, "
+        f"{summary['env_steps']:,} control steps in {summary['wall_s']:.1f} s on {summary['devices']} device(s)"
+        + (f" in each of {processes} processes (process 0's timing)" if processes > 1 else "")
+        + "; "
+        + f"{format_rate(summary['env_steps_per_s'])} {'after the first chunk' if summary['steady'] else 'overall'}, "
         f"the first chunk taking {summary['compile_s']:.1f} s with compilation"
     )
     print(f"wrote {out / 'summary.json'} and {out / 'metrics.npz'}")

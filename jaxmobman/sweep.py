@@ -108,6 +108,7 @@ def run_sweep(
     log: Callable[[str], None] = print,
     part: tuple[int, int] = (0, 1),
     controller: Controller | None = None,
+    collective: bool = False,
 ) -> dict | None:
     """Run (or resume) a sweep, writing ``out/summary.json`` and ``out/metrics.npz``.
 
@@ -125,6 +126,10 @@ def run_sweep(
         or per process sharing ``out``, e.g. ``(jax.process_index(), jax.process_count())``).
         Parts keep each other's chunks; the part that finds every chunk present writes the
         results, and ``DIR/chunks/`` is then left in place for the others.
+      collective: the parts are the processes of one ``jax.distributed`` job (``part`` is
+        ``(jax.process_index(), jax.process_count())``): the chunks' metrics are gathered over
+        JAX's collectives (:mod:`jaxmobman.distributed`), process 0 writes the results, and no
+        folder is shared.
     Returns:
       The summary dictionary (also written to ``summary.json``), or None for a part that
       finished before the others.
@@ -143,10 +148,10 @@ def run_sweep(
                 f"{out}: another sweep is writing here ({folder_lock.describe(holder)}, lock {path.name}); "
                 "parts of one sweep share a folder, a whole sweep has it alone"
             )
-        return _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part, controller)
+        return _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part, controller, collective)
 
 
-def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part, controller):
+def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part, controller, collective=False):
     index, count = part
     gains = Gains() if gains is None else gains
     robot = Robot() if robot is None else robot
@@ -190,6 +195,11 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     run = chunk_runner(sweep_function(plant, controller, dt), size, devices)
     key = jax.random.key(config.seed)
     spans = list(iter_chunks(config.n, size))
+    collective = collective and count > 1
+    if collective and len(spans) < count:
+        raise ValueError(
+            f"{len(spans)} chunks of {size} for {count} processes: every process needs one (a smaller --chunk-size)"
+        )
     done = {p.name for p in chunks_dir.glob("chunk_*.npz")}
     mine = spans[index::count]
     todo = [(a, b) for a, b in mine if _chunk_name(a, b) not in done]
@@ -229,17 +239,22 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     else:
         rate = steps_done / wall if steps_done else 0.0
 
-    missing = [s for s in spans if not (chunks_dir / _chunk_name(*s)).exists()]
-    if missing:
-        log(f"part {index}/{count} done; {len(missing)} of {len(spans)} chunks still to come from the other parts")
-        return None
-    parts = [dict(np.load(chunks_dir / _chunk_name(a, b))) for a, b in spans]
-    for (a, b), chunk in zip(spans, parts):
-        if str(chunk.get("run_id", "")) != run_id:
-            raise ValueError(
-                f"{chunks_dir / _chunk_name(a, b)} belongs to run {chunk.get('run_id')}, not {run_id}; "
-                "rerun without --resume to start over"
-            )
+    if collective:
+        from jaxmobman import distributed
+
+        held = {(a, b): _read_chunk(chunks_dir, a, b, run_id) for a, b in mine}
+        every = distributed.gather_chunks(spans, index, count, held, size)  # every process waits here
+        shutil.rmtree(chunks_dir, ignore_errors=True)
+        if index != 0:
+            log(f"process {index} of {count}: {len(mine)} chunks done, gathered by process 0, which writes the results")
+            return None
+        parts = [every[s] for s in spans]
+    else:
+        missing = [s for s in spans if not (chunks_dir / _chunk_name(*s)).exists()]
+        if missing:
+            log(f"part {index}/{count} done; {len(missing)} of {len(spans)} chunks still to come from the other parts")
+            return None
+        parts = [_read_chunk(chunks_dir, a, b, run_id) for a, b in spans]
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in Metrics._fields}
     summary = summarize(metrics, constraint_names(controller))
     summary.update(
@@ -260,6 +275,7 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
         scenarios_file=config.scenarios_file,
         generator=asdict(config.generator),
         devices=len(devices) if devices else jax.local_device_count(),
+        processes=count if collective else 1,
         version=_version(),
     )
     # metrics.npz first, summary.json last: the summary commits the pair, and both carry the run id
@@ -270,6 +286,17 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     if count == 1:
         shutil.rmtree(chunks_dir)
     return summary
+
+
+def _read_chunk(chunks_dir: Path, start: int, stop: int, run_id: str) -> dict:
+    """A finished chunk's metrics, checked to be of run ``run_id``."""
+    path = chunks_dir / _chunk_name(start, stop)
+    chunk = dict(np.load(path))
+    if str(chunk.get("run_id", "")) != run_id:
+        raise ValueError(
+            f"{path} belongs to run {chunk.get('run_id')}, not {run_id}; rerun without --resume to start over"
+        )
+    return {k: chunk[k] for k in Metrics._fields}
 
 
 def finished_or_run(

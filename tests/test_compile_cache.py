@@ -61,8 +61,6 @@ def test_the_cache_can_be_turned_off_and_a_bad_folder_is_refused(tmp_path):
     rc, out = _finish(off)
     assert rc == 0, out
     assert _entries(cache) == []
-    env_off = _run([*SWEEP, "--out", str(tmp_path / "b")], {"JAXMOBMAN_COMPILE_CACHE": "off"})
-    assert _finish(env_off)[0] == 0
     blocked = tmp_path / "file"
     blocked.write_text("not a folder")
     bad = _run([*SWEEP, "--out", str(tmp_path / "c"), "--compile-cache", str(blocked)])

@@ -47,7 +47,8 @@ async def _steps_during(url: str, seconds: float) -> tuple[int, int, float]:
 
 @pytest.mark.parametrize("frame", ["x", json.dumps({"v": 1, "type": "joystick", "x": 0.9, "y": 0.0})])
 def test_a_flooding_client_cannot_starve_another_session(tmp_path, frame):
-    server = TeleopServer(jm.KinematicPlant(), record_dir=tmp_path, max_sessions=2, log=lambda s: None)
+    # Bursts of 10: the flood is closed after 100 dropped frames, about a second into it.
+    server = TeleopServer(jm.KinematicPlant(), record_dir=tmp_path, max_sessions=2, log=lambda s: None, frame_burst=10)
     with RunningServer(server) as rs:
         # The flood comes from another process, as from another tab or program.
         flood = subprocess.Popen([sys.executable, FLOOD, rs.url + "/ws", "5", frame], stdout=subprocess.PIPE, text=True)
