@@ -1,16 +1,15 @@
 """A sweep as two jax.distributed processes on loopback, one device each, gathered over JAX's
 collectives: bitwise the single-process sweep, with no folder shared."""
 
-import os
 import socket
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from cli_helpers import finish, start
 
 from jaxmobman.sweep import load_sweep
 
+ONE_DEVICE = {"JAXMOBMAN_HOST_DEVICES": "1"}
 SWEEP = ["sweep", "--n", "40", "--horizon", "120", "--seed", "9", "--chunk-size", "8", "--no-progress"]
 
 
@@ -20,33 +19,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start(args):
-    env = dict(os.environ, JAXMOBMAN_HOST_DEVICES="1")
-    env.pop("XLA_FLAGS", None)
-    return subprocess.Popen(
-        [sys.executable, "-m", "jaxmobman.cli", *args],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-
-
-def _finish(proc) -> tuple[int, str]:
-    try:
-        out, _ = proc.communicate(timeout=300)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return proc.returncode, out
-
-
 def test_two_processes_give_the_single_process_results_bitwise(tmp_path):
     port = _free_port()
     coordinator = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
-    job = [_start([*SWEEP, "--out", str(tmp_path / f"host{i}"), *coordinator, "--process-id", str(i)]) for i in (0, 1)]
-    single = _start([*SWEEP, "--out", str(tmp_path / "single")])
-    for rc, out in map(_finish, [*job, single]):
+    job = [
+        start([*SWEEP, "--out", str(tmp_path / f"host{i}"), *coordinator, "--process-id", str(i)], ONE_DEVICE)
+        for i in (0, 1)
+    ]
+    single = start([*SWEEP, "--out", str(tmp_path / "single")], ONE_DEVICE)
+    for rc, out in map(finish, [*job, single]):
         assert rc == 0, out[-3000:]
     s_job, m_job = load_sweep(tmp_path / "host0")
     s_one, m_one = load_sweep(tmp_path / "single")
@@ -74,5 +55,5 @@ def test_two_processes_give_the_single_process_results_bitwise(tmp_path):
     ],
 )
 def test_bad_distributed_flags_are_refused_by_name(tmp_path, flags, message):
-    rc, out = _finish(_start([*SWEEP, "--out", str(tmp_path / "x"), *flags]))
+    rc, out = finish(start([*SWEEP, "--out", str(tmp_path / "x"), *flags], ONE_DEVICE))
     assert rc == 2 and message in out, out[-2000:]
