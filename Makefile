@@ -50,7 +50,7 @@ browser:
 ## two cores keeps both busy (measured here: 8 min 15 s against 10 min 32 s with two).
 TEST_WORKERS ?= $(shell $(PYTHON) -c "import os; print(len(os.sched_getaffinity(0)) + 1)")
 test: $(STAMP) lint browser
-	$(BIN)/pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 ## The slow cases only.
 test-slow: $(STAMP)

@@ -33,6 +33,7 @@ class FrameBudget:
     burst: int
     now: float
     dropped: int = 0
+    admitted: int = 0
 
     def __post_init__(self):
         if not (isinstance(self.rate, (int, float)) and self.rate > 0 and self.rate == self.rate):
@@ -51,6 +52,7 @@ class FrameBudget:
         self._refill(now)
         if self._tokens >= 1.0:
             self._tokens -= 1.0
+            self.admitted += 1
             return True
         self.dropped += 1
         return False

@@ -121,6 +121,7 @@ class TeleopServer:
         self.budgets: dict[int, FrameBudget] = {}
         self.lost: dict[int, int] = {}
         self.dropped_frames = 0  # over every connection, closed ones included
+        self.admitted_frames = 0  # likewise, the frames read and handled
 
     def new_session(self) -> LiveSession:
         return LiveSession(self.plant, self.scenario, self.robot, self.gains, controller=self.controller)
@@ -196,6 +197,7 @@ class TeleopServer:
                 "refused_origin": self.refused_origin,
                 "refused_token": self.refused_token,
                 "dropped_frames": self.dropped_frames,
+                "admitted_frames": self.admitted_frames,
                 "closed_floods": self.closed_floods,
             }
         )
@@ -247,6 +249,7 @@ class TeleopServer:
                     # flood waits in the client's own buffers.
                     await asyncio.sleep(budget.wait(loop.time()))
                     continue
+                self.admitted_frames += 1
                 if msg.type == WSMsgType.TEXT:
                     await self._handle(sid, session, ws, control, msg.data)
                 else:
