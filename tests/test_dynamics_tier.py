@@ -68,7 +68,11 @@ def trajectories(slow_scenarios):
     return out
 
 
-@pytest.mark.parametrize("plant", [MJXPlant(), MujocoPlant()], ids=["mjx", "mujoco"])
+# The MJX case is slow (its compile); the MJCF is one model for both, and MJX runs in this file's
+# sweep and tier-agreement tests.
+@pytest.mark.parametrize(
+    "plant", [pytest.param(MJXPlant(), marks=pytest.mark.slow), MujocoPlant()], ids=["mjx", "mujoco"]
+)
 def test_equal_wheel_speeds_drive_straight_and_opposite_ones_turn_at_the_kinematic_rate(plant):
     kinematic = jm.KinematicPlant()
     with jax.numpy_rank_promotion("allow"):

@@ -25,7 +25,8 @@ def test_a_second_sweep_into_a_busy_folder_is_refused_with_the_holder_named(tmp_
     """A real sweep runs in another process; a second one into the same --out is refused while it
     holds the folder, and the first one's results are whole and its own."""
     out = tmp_path / "d"
-    args = ["sweep", "--n", "512", "--horizon", "1500", "--seed", "3", "--out", str(out), "--no-progress"]
+    # It holds the folder from before it compiles (several seconds) to its end: time enough.
+    args = ["sweep", "--n", "256", "--horizon", "400", "--seed", "3", "--out", str(out), "--no-progress"]
     log = tmp_path / "first.log"
     with open(log, "wb") as sink:
         first = subprocess.Popen([sys.executable, "-m", "jaxmobman.cli", *args], stdout=sink, stderr=sink)
@@ -42,7 +43,7 @@ def test_a_second_sweep_into_a_busy_folder_is_refused_with_the_holder_named(tmp_
     finally:
         assert first.wait(timeout=300) == 0, log.read_text()
     summary, metrics = load_sweep(out)
-    assert summary["seed"] == 3 and summary["n"] == 512 and metrics["success"].shape == (512,)
+    assert summary["seed"] == 3 and summary["n"] == 256 and metrics["success"].shape == (256,)
     assert not (out / LOCK_NAME).exists()  # released
 
 
