@@ -50,7 +50,7 @@ def test_every_notebook_is_listed_and_stored_without_outputs():
 
 
 #: Notebooks run only by ``make test-slow`` (what they call is tested in the default suite too).
-SLOW = {"gain_tuning.ipynb", "dynamics_gap.ipynb"}
+SLOW = {"gain_tuning.ipynb", "dynamics_gap.ipynb", "success_statistics.ipynb"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(SMALL)])
