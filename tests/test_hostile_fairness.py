@@ -50,9 +50,9 @@ def test_a_flooding_client_cannot_starve_another_session(tmp_path, frame):
     """What the flood may take is bounded by the budget, not by the machine's speed: the server
     reads at most the burst and two frames per 1/rate from it (one admitted, one dropped and
     waited on), where it read every frame before (about 10^5 a second). The other session is
-    served meanwhile, and whatever time its loop loses (here to the flood, or to a loaded test
-    machine) is counted in its missed deadlines. How fast it runs is measured, not asserted: the
-    note and the README give the probe's figure (398 of 398 steps under either flood)."""
+    served meanwhile; how fast depends on the machine's load, so it is measured by
+    ``benchmarks/teleop_flood.py`` (398 of 398 steps under either flood), not asserted here, and
+    the counting of lost time is tested below on a stall of known length."""
     # Bursts of 10: the flood is closed after 100 dropped frames, about a second into it.
     rate, burst = 100.0, 10
     server = TeleopServer(
@@ -63,7 +63,7 @@ def test_a_flooding_client_cannot_starve_another_session(tmp_path, frame):
         t0 = time.monotonic()
         flood = subprocess.Popen([sys.executable, FLOOD, rs.url + "/ws", "5", frame], stdout=subprocess.PIPE, text=True)
         time.sleep(1.0)
-        steps, missed, wall = asyncio.run(_steps_during(rs.url, 3.0))
+        steps, _, wall = asyncio.run(_steps_during(rs.url, 3.0))
         out, _ = flood.communicate(timeout=60)
         flood_s = time.monotonic() - t0
         dropped, closed, admitted = server.dropped_frames, server.closed_floods, server.admitted_frames
@@ -73,9 +73,7 @@ def test_a_flooding_client_cannot_starve_another_session(tmp_path, frame):
     assert flooded["sent"] > 10 * read_from_flood > 0, flooded  # most of the flood never left the client's buffers
     assert flooded["rate_limited"] == 1  # told once, then counted...
     assert closed == 1 and flooded["closed"] == 1008  # ...and a flood is closed, freeing its slot
-    periods = wall / 0.01
-    assert steps > 0 and steps <= periods + 5
-    assert steps + missed >= 0.9 * periods, (steps, missed, periods)  # no lost time goes uncounted
+    assert 0 < steps <= wall / 0.01 + 5  # served meanwhile (how fast depends on the machine's load)
 
 
 def test_time_the_loop_loses_is_counted_as_missed_deadlines(tmp_path):
