@@ -1,12 +1,16 @@
-"""Gradient tuning against CMA-ES and random search on the same scenarios and budget.
+"""Gradient tuning against CMA-ES and random search: seeds, budgets and parameter sets, with intervals.
 
     python experiments/tune_compare.py --out runs/tune_compare
+    python experiments/tune_compare.py --seeds 0 --iterations 120 --sets W,K,alpha_max   # one run
 
-A thin wrapper of :func:`jaxmobman.tuning.compare_methods`: runs the three methods on one
-training set and one validation set, evaluates the defaults and each method's best gains with the
-exact metrics on a held-out set of ``--n-test`` scenarios, and writes ``results.json``,
-``tuning_curves.png`` and one folder per method. Gradient-free methods get ``--budget-ratio``
-times the gradient run's rollouts. An interrupted run resumes where it stopped.
+A thin wrapper of :func:`jaxmobman.tuning_study.run_study`: for every seed, every gradient budget
+(``--iterations``) and every parameter set (``--sets``: ``W,K,alpha_max`` and ``all``, every
+continuous gain the controller reads), runs the three methods on the seed's training and
+validation sets, the gradient-free ones with ``--budget-ratio`` times the gradient's rollouts;
+evaluates each method's gains on the seed's held-out set along the way (learning curves) and at
+the end; writes ``study.json`` (held-out loss with 95 % t intervals over seeds, pooled success
+with Wilson intervals, the rollouts the gradient needed to reach CMA-ES's final held-out loss),
+``study_curves.png`` and one folder per run. An interrupted study resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -18,30 +22,78 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
+def _ints(flag):
+    def parse(text):
+        try:
+            values = tuple(int(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} = {text!r}: expected comma-separated integers") from None
+        if not values:
+            raise argparse.ArgumentTypeError(f"{flag} = {text!r}: expected at least one integer")
+        return values
+
+    return parse
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/tune_compare")
-    parser.add_argument("--iterations", type=int, default=120, help="gradient steps")
+    parser.add_argument("--seeds", type=_ints("--seeds"), default=(0, 1, 2), help="default 0,1,2")
+    parser.add_argument("--iterations", type=_ints("--iterations"), default=(60, 150), help="gradient budgets")
+    parser.add_argument(
+        "--sets", default="W,K,alpha_max;all", help="parameter sets separated by ';' (default 'W,K,alpha_max;all')"
+    )
+    parser.add_argument("--controller", default="paper", help="the controller tuned (default paper)")
     parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--popsize", type=int, default=8)
     parser.add_argument("--budget-ratio", type=float, default=5.0, help="gradient-free rollouts / gradient rollouts")
     parser.add_argument("--n-train", type=int, default=512)
     parser.add_argument("--n-val", type=int, default=256)
     parser.add_argument("--n-test", type=int, default=2048)
     parser.add_argument("--horizon", type=int, default=2000)
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--validate-every", type=int, default=10)
+    parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    for name in ("batch_size", "n_train", "n_val", "n_test", "horizon", "validate_every"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} = {getattr(args, name)}: expected an integer >= 1")
+    if not args.budget_ratio > 0:
+        parser.error(f"--budget-ratio = {args.budget_ratio}: expected > 0")
 
     from jaxmobman.cli import configure_runtime
 
     configure_runtime()
-    from jaxmobman.tuning import compare_methods, format_comparison
+    from jaxmobman import tuning
+    from jaxmobman.controllers import make_controller
+    from jaxmobman.tuning_study import format_study, run_study
 
-    kwargs = {k: v for k, v in vars(args).items() if k != "out"}
-    results = compare_methods(args.out, **kwargs)
-    print(format_comparison(results))
-    print(f"wrote {Path(args.out) / 'results.json'} and {Path(args.out) / 'tuning_curves.png'}")
+    try:
+        problem = tuning.Problem(exact=make_controller(args.controller))
+    except ValueError as exc:
+        parser.error(f"--controller: {exc}")
+    sets = {}
+    for text in (t.strip() for t in args.sets.split(";") if t.strip()):
+        names = tuning.all_parameters(problem) if text == "all" else tuple(p.strip() for p in text.split(","))
+        try:
+            sets[text] = tuning.check_parameters(names)
+        except ValueError as exc:
+            parser.error(f"--sets: {exc}")
+    study = run_study(
+        args.out,
+        seeds=args.seeds,
+        iterations=args.iterations,
+        parameter_sets=sets,
+        problem=problem,
+        budget_ratio=args.budget_ratio,
+        batch_size=args.batch_size,
+        n_train=args.n_train,
+        n_val=args.n_val,
+        n_test=args.n_test,
+        horizon=args.horizon,
+        validate_every=args.validate_every,
+        progress=not args.no_progress,
+    )
+    print(format_study(study))
+    print(f"wrote {Path(args.out) / 'study.json'} and {Path(args.out) / 'study_curves.png'}")
     return 0
 
 

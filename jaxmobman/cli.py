@@ -218,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument(
         "--parameters",
         default="W,K,alpha_max",
-        help="comma-separated tuned fields among W, K, alpha_max, transition_time, tau_min (default W,K,alpha_max)",
+        help="comma-separated fields of Gains to tune, or 'all': every continuous gain the controller reads "
+        "(default W,K,alpha_max)",
     )
     tn.add_argument("--learning-rate", type=float, default=0.05, help="peak Adam step on log-gains (grad)")
     tn.add_argument("--popsize", type=_positive_int("--popsize"), default=8, help="candidates per generation")
@@ -352,6 +353,10 @@ def _tune(parser, args) -> int:
     from jaxmobman import tuning
 
     base = _load_gains(parser, args.gains)
+    problem = tuning.Problem(exact=_make_controller(parser, args))
+    names = tuple(p.strip() for p in args.parameters.split(",") if p.strip())
+    if names == ("all",):
+        names = tuning.all_parameters(problem)
     try:
         config = tuning.TuneConfig(
             method=args.method,
@@ -361,7 +366,7 @@ def _tune(parser, args) -> int:
             n_val=args.n_val,
             horizon=args.horizon,
             seed=args.seed,
-            parameters=tuple(p.strip() for p in args.parameters.split(",") if p.strip()),
+            parameters=names,
             learning_rate=args.learning_rate,
             popsize=args.popsize,
             validate_every=args.validate_every,
@@ -370,7 +375,6 @@ def _tune(parser, args) -> int:
     except ValueError as exc:
         parser.error(str(exc).replace("TuneConfig.", "--").replace("_", "-"))
     out = _check_writable(parser, args.out)
-    problem = tuning.Problem(exact=_make_controller(parser, args))
     print(
         f"jaxmobman tune: {config.method}, controller {_controller_text(args)}, {config.iterations} iterations, "
         f"minibatches of {config.batch_size} "

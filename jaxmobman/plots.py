@@ -200,6 +200,34 @@ def tuning_curves_figure(histories: dict, path: str | Path | None = None):
     return _finish(fig, path)
 
 
+def study_curves_figure(runs: list[dict], path: str | Path | None = None):
+    """Held-out learning curves of a tuning study (:func:`jaxmobman.tuning_study.run_study`): the
+    held-out loss of each method's best-so-far gains, over the defaults' held-out loss on the same
+    set (so the seeds' different sets share one scale), against the training rollouts; one panel
+    per parameter set and budget, one line per seed and method."""
+    panels = sorted({(r["set"], r["iterations"]) for r in runs}, key=lambda k: (str(k[0]), k[1]))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.8), squeeze=False)
+    for ax, (label, its) in zip(axes[0], panels):
+        labelled = set()
+        for run in (r for r in runs if (r["set"], r["iterations"]) == (label, its)):
+            defaults = run["result"]["table"]["defaults"]["loss"]
+            for method, curve in run["curves"].items():
+                x = [p["rollouts"] for p in curve]
+                y = [p["test_loss"] / defaults for p in curve]
+                name = None if method in labelled else method
+                labelled.add(method)
+                ax.plot(x, y, "-", color=_METHOD_COLOURS.get(method), alpha=0.8, label=name)
+        ax.axhline(1.0, color="k", ls="--", lw=0.8, alpha=0.5)
+        ax.set_xscale("symlog", linthresh=100)
+        ax.set_title(f"{label}, gradient {its} iterations", fontsize=9)
+        ax.set_xlabel("training scenario rollouts")
+        ax.set_ylabel("held-out loss / defaults' (best so far)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
 def factorial_rates_figure(
     rows: list[dict],
     x: str,

@@ -3,11 +3,18 @@ r"""Gain tuning: a smooth surrogate loss of whole rollouts, optax on its gradien
 The data flow ends here: ``robot + scenario -> controller -> plant -> rollout -> metrics -> loss
 -> optimizer``.
 
-**Parameters.** :data:`DEFAULT_PARAMETERS` (W, K, alpha_max) and optionally those of
-:data:`OPTIONAL_PARAMETERS` (``transition_time``, the beta^3 transition; ``tau_min``, the
-set-point filter's smallest time constant) are tuned through their logarithm, so every step keeps
-them positive: ``gain = exp(theta)``. The switching thresholds are not tuned (their ordering
-constraints on < off <= influence would need a constrained parametrisation).
+**Parameters.** :data:`DEFAULT_PARAMETERS` (W, K, alpha_max) by default; any field of
+:class:`~jaxmobman.control.Gains` may be named, and :func:`all_parameters` gives every continuous
+gain the tuned controller reads (``--parameters all``). Each is tuned through an unconstrained
+variable theta chosen so that every value of theta is a valid set of gains:
+
+- a positive gain is ``exp(theta)``;
+- a fraction in (0, 1] (:data:`FRACTIONS`: speed_margin, slow_alpha, speed_floor) is
+  ``sigmoid(theta)``;
+- a threshold that must stay below another (:data:`BELOW`: stop < on < off <= influence for the
+  obstacle and the joint limits, manipulability_on < off) is ``parent * r * sigmoid(theta)``
+  with ``r`` = :data:`RATIO_MAX` just below 1, so the orderings Gains requires hold for every
+  theta; a threshold that is not tuned keeps its ratio to its parent when the parent moves.
 
 **Surrogate loss** (:func:`scenario_loss`, per scenario, averaged over a batch):
 
@@ -66,8 +73,27 @@ from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
 
 #: Tuned by default.
 DEFAULT_PARAMETERS = ("W", "K", "alpha_max")
-#: May be added with ``parameters=``.
+#: Named in the first tuning experiments (any field of Gains may be tuned).
 OPTIONAL_PARAMETERS = ("transition_time", "tau_min")
+#: Every field of Gains, in its order.
+GAIN_FIELDS = tuple(f.name for f in dataclasses.fields(Gains))
+#: Gains in (0, 1]: ``gain = sigmoid(theta)``.
+FRACTIONS = ("speed_margin", "slow_alpha", "speed_floor")
+#: Thresholds below another gain: ``gain = parent * RATIO_MAX * sigmoid(theta)`` (module docstring).
+BELOW = {
+    "obstacle_off": "obstacle_influence",
+    "obstacle_on": "obstacle_off",
+    "obstacle_stop": "obstacle_on",
+    "joint_margin_off": "joint_influence",
+    "joint_margin_on": "joint_margin_off",
+    "joint_stop": "joint_margin_on",
+    "manipulability_on": "manipulability_off",
+}
+#: Largest ratio of a threshold to its parent: below 1 by more than float32 rounding, so the
+#: strict orderings hold after rounding.
+RATIO_MAX = 1.0 - 1e-3
+#: Smallest starting value of a gain mapped by a logarithm or a logit (a gain of 0 starts here).
+_TINY = 1e-6
 METHODS = ("grad", "cmaes", "random")
 
 
@@ -151,21 +177,89 @@ def scenario_loss(traj: Trajectory, config: LossConfig, robot: Robot) -> jax.Arr
 
 
 def check_parameters(parameters: tuple[str, ...]) -> tuple[str, ...]:
-    allowed = DEFAULT_PARAMETERS + OPTIONAL_PARAMETERS
-    unknown = [p for p in parameters if p not in allowed]
+    unknown = [p for p in parameters if p not in GAIN_FIELDS]
     if unknown or not parameters or len(set(parameters)) != len(parameters):
-        raise ValueError(f"parameters = {parameters!r}: expected distinct names among {allowed}")
+        raise ValueError(
+            f"parameters = {parameters!r}: expected distinct fields of Gains among {GAIN_FIELDS} "
+            "(or 'all' on the command line)"
+        )
     return tuple(parameters)
 
 
+def _depth(name: str) -> int:
+    return 1 + _depth(BELOW[name]) if name in BELOW else 0
+
+
+#: Gains in an order that puts every parent of :data:`BELOW` before its thresholds.
+_ORDER = tuple(sorted(GAIN_FIELDS, key=_depth))
+
+
+def _logit(x):
+    x = jnp.clip(x, _TINY, 1.0 - _TINY)
+    return jnp.log(x) - jnp.log1p(-x)
+
+
 def gains_to_theta(gains: Gains, parameters: tuple[str, ...]) -> dict[str, jax.Array]:
-    """The log-parameters of ``gains`` (the optimiser's variables)."""
-    return {name: jnp.log(getattr(gains, name)) for name in parameters}
+    """The unconstrained variables of ``gains``' tuned fields (the optimiser's variables; module
+    docstring); :func:`theta_to_gains` inverts it."""
+    theta = {}
+    for name in parameters:
+        value = jnp.asarray(getattr(gains, name))
+        if name in BELOW:
+            theta[name] = _logit(value / jnp.asarray(getattr(gains, BELOW[name])) / RATIO_MAX)
+        elif name in FRACTIONS:
+            theta[name] = _logit(value)
+        else:
+            theta[name] = jnp.log(jnp.maximum(value, _TINY))
+    return theta
 
 
 def theta_to_gains(base: Gains, theta: dict[str, jax.Array]) -> Gains:
-    """``base`` with the tuned fields set to ``exp(theta)`` (traceable)."""
-    return dataclasses.replace(base, **{name: jnp.exp(value) for name, value in theta.items()})
+    """``base`` with the tuned fields set from ``theta`` (traceable). A threshold of
+    :data:`BELOW` that is not tuned keeps its ratio to its parent when the parent is changed."""
+    values: dict[str, Any] = {}
+    for name in _ORDER:
+        parent = BELOW.get(name)
+        if name in theta:
+            t = theta[name]
+            if parent is not None:
+                values[name] = values.get(parent, getattr(base, parent)) * (RATIO_MAX * jax.nn.sigmoid(t))
+            elif name in FRACTIONS:
+                values[name] = jax.nn.sigmoid(t)
+            else:
+                values[name] = jnp.exp(t)
+        elif parent is not None and parent in values:
+            values[name] = values[parent] * (getattr(base, name) / getattr(base, parent))
+    return dataclasses.replace(base, **values)
+
+
+def all_parameters(problem: Problem | None = None, robot: Robot | None = None) -> tuple[str, ...]:
+    """Every continuous gain the tuning loss of ``problem``'s controller depends on, in the order
+    of :class:`~jaxmobman.control.Gains`.
+
+    Found, for any controller, by tracing the loss of a short rollout as a function of every
+    gain's theta and removing the dead code: a gain whose theta is left unused is one the
+    controller does not read (``qp_task_weight`` for the paper's controller, say).
+    """
+    from jax._src.interpreters import partial_eval
+
+    problem = Problem() if problem is None else problem
+    robot = Robot() if robot is None else robot
+    base = Gains()
+    scenario = random_scenarios(jax.random.key(0), 1, GeneratorConfig(horizon=4), robot)[0]
+
+    def loss(theta):
+        gains = theta_to_gains(base, theta)
+        return scenario_loss(
+            _rollout(problem.plant, problem.exact_controller, robot, gains, scenario), problem.loss, robot
+        )
+
+    theta = gains_to_theta(base, GAIN_FIELDS)
+    closed = jax.make_jaxpr(loss)(theta)
+    _, used = partial_eval.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
+    leaves, _ = jax.tree_util.tree_flatten_with_path(theta)
+    read = {path[0].key for (path, _), u in zip(leaves, used) if u}
+    return tuple(name for name in GAIN_FIELDS if name in read)
 
 
 def flatten_theta(theta: dict[str, Any], parameters: tuple[str, ...]) -> np.ndarray:
@@ -197,10 +291,16 @@ class Problem:
     checkpoint: bool = True
     exact: Any = None  # the controller tuned (any jaxmobman.controllers.Controller); None: PaperController(priority)
 
+    def __post_init__(self):
+        # Filled in, so Problem() and Problem(exact=PaperController()) are equal and share their
+        # compiled programs.
+        if self.exact is None:
+            object.__setattr__(self, "exact", PaperController(self.priority))
+
     @property
     def exact_controller(self):
         """The controller whose gains are tuned and validated (exact arbitration)."""
-        return PaperController(self.priority) if self.exact is None else self.exact
+        return self.exact
 
     @property
     def controller(self):
@@ -439,7 +539,7 @@ def tune(
             "val_collision_rate": summary["collision_rate"],
             "val_tracking_rmse_mean": summary["tracking_rmse_mean"],
             "val_speed_ratio_mean": summary["speed_ratio_mean"],
-            "gains": {p: np.asarray(getattr(gains, p)).tolist() for p in config.parameters},
+            "gains": gains.to_dict(),  # every field (a tuned parent moves its untuned thresholds)
         }
         history["records"].append(record)
         improved = math.isfinite(summary["loss"]) and summary["loss"] < state["best_loss"]
@@ -523,7 +623,7 @@ def compare_methods(
     out: str | Path,
     iterations: int = 120,
     batch_size: int = 32,
-    popsize: int = 8,
+    popsize: int | None = 8,
     budget_ratio: float = 5.0,
     n_train: int = 512,
     n_val: int = 256,
@@ -533,21 +633,30 @@ def compare_methods(
     validate_every: int = 10,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    parameters: tuple[str, ...] = DEFAULT_PARAMETERS,
+    problem: Problem | None = None,
 ) -> dict:
     """Gradient tuning against CMA-ES and random search on the same sets, held-out evaluation.
 
     The gradient run takes ``iterations`` steps of ``batch_size``; the gradient-free methods get
-    ``budget_ratio`` times its rollouts. Each method's files go to ``out/<method>/``; writes
-    ``out/results.json`` (the held-out table, and how many rollouts the gradient run needed to
-    reach CMA-ES's best validation loss) and ``out/tuning_curves.png``. Returns the results.
+    ``budget_ratio`` times its rollouts, in generations of ``popsize`` candidates (None: CMA-ES's
+    own default for the number of tuned scalars, ``4 + 3 ln n``). Each method's files go to
+    ``out/<method>/``; writes ``out/results.json`` (the held-out table, and how many rollouts the
+    gradient run needed to reach CMA-ES's best validation loss) and ``out/tuning_curves.png``.
+    Returns the results, with each method's history under ``histories``.
     """
     from jaxmobman.plots import tuning_curves_figure
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    problem = Problem() if problem is None else problem
+    if popsize is None:
+        scalars = sum(int(np.size(getattr(Gains(), p))) for p in check_parameters(tuple(parameters)))
+        popsize = 4 + int(3 * math.log(scalars))
     grad_rollouts = iterations * batch_size
     generations = max(1, round(budget_ratio * grad_rollouts / (batch_size * popsize)))
     common = dict(batch_size=batch_size, n_train=n_train, n_val=n_val, horizon=horizon, seed=seed, popsize=popsize)
+    common["parameters"] = tuple(parameters)
     every = max(1, validate_every // 2)
     configs = {
         "grad": TuneConfig(method="grad", iterations=iterations, validate_every=validate_every, **common),
@@ -557,8 +666,8 @@ def compare_methods(
     histories, held = {}, {}
     for name, config in configs.items():
         log(f"== {name}: {config.iterations} iterations")
-        histories[name] = tune(config, out / name, progress=progress, log=log, resume=True)
-        held[name] = held_out(config, out / name, n_test=n_test)
+        histories[name] = tune(config, out / name, problem=problem, progress=progress, log=log, resume=True)
+        held[name] = held_out(config, out / name, problem=problem, n_test=n_test)
 
     keys = ("success_rate", "success_ci95", "collision_rate", "tracking_rmse_mean", "speed_ratio_mean", "loss")
     table = {"defaults": {"rollouts": 0, **{k: held["grad"]["defaults"][k] for k in keys}}}
@@ -583,7 +692,7 @@ def compare_methods(
     }
     _write_json(out / "results.json", results)
     tuning_curves_figure(histories, out / "tuning_curves.png")
-    return results
+    return {**results, "histories": histories}
 
 
 def format_comparison(results: dict) -> str:

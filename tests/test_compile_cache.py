@@ -15,11 +15,16 @@ def _entries(folder):
     return sorted(p.name for p in folder.iterdir() if p.name.endswith("-cache")) if folder.exists() else []
 
 
-def test_a_second_sweep_loads_every_program_from_the_cache(tmp_path):
-    cache = tmp_path / "cache"
+def test_a_second_sweep_loads_every_program_from_the_cache_and_off_writes_nothing(tmp_path):
+    cache, unused = tmp_path / "cache", tmp_path / "unused"
     first = start([*SWEEP, "--out", str(tmp_path / "cold"), "--compile-cache", str(cache)])
-    rc, out = finish(first)
-    assert rc == 0, out
+    # Beside it, a run with the cache turned off although the environment names a folder.
+    off = start(
+        [*SWEEP, "--out", str(tmp_path / "off"), "--no-compile-cache"], {"JAXMOBMAN_COMPILE_CACHE": str(unused)}
+    )
+    for rc, out in map(finish, (first, off)):
+        assert rc == 0, out
+    assert _entries(unused) == []
     cold = _entries(cache)
     assert cold, "the first run wrote no compiled program"
     # Two processes at once on the warm folder (reads and writes go through JAX's file lock).
@@ -28,20 +33,15 @@ def test_a_second_sweep_loads_every_program_from_the_cache(tmp_path):
         assert rc == 0, out
     assert _entries(cache) == cold  # nothing compiled anew
     _, m_cold = load_sweep(tmp_path / "cold")
-    for i in (1, 2):
-        _, m_warm = load_sweep(tmp_path / f"warm{i}")
-        for name in m_cold:
-            np.testing.assert_array_equal(m_cold[name], m_warm[name], err_msg=name)
+    for name in ("off", "warm1", "warm2"):
+        _, m = load_sweep(tmp_path / name)
+        for field in m_cold:
+            np.testing.assert_array_equal(m_cold[field], m[field], err_msg=f"{name}: {field}")
     summary = json.loads((tmp_path / "warm1" / "summary.json").read_text())
     assert summary["n"] == 16
 
 
-def test_the_cache_can_be_turned_off_and_a_bad_folder_is_refused(tmp_path):
-    cache = tmp_path / "cache"
-    off = start([*SWEEP, "--out", str(tmp_path / "a"), "--no-compile-cache"], {"JAXMOBMAN_COMPILE_CACHE": str(cache)})
-    rc, out = finish(off)
-    assert rc == 0, out
-    assert _entries(cache) == []
+def test_a_folder_that_cannot_be_written_is_refused(tmp_path):
     blocked = tmp_path / "file"
     blocked.write_text("not a folder")
     bad = start([*SWEEP, "--out", str(tmp_path / "c"), "--compile-cache", str(blocked)])

@@ -173,7 +173,9 @@ def test_sim_to_sim_report_on_shared_scenarios(slow_scenarios):
     assert 0 <= entry["lag_steps"]["v"] <= 10
 
 
-@pytest.mark.parametrize("tier", ["mujoco", "mjx"])
+# MJX's case is slow (a compile of its own); MJX runs in this file's tier-agreement tests, and the
+# command line builds either tier's plant by name (cli.make_plant).
+@pytest.mark.parametrize("tier", ["mujoco", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_sweep_cli_runs_the_dynamics_tiers(tmp_path, tier):
     out = tmp_path / tier
     rc = cli_main(["sweep", "--tier", tier, "--n", "4", "--horizon", "50", "--chunk-size", "4", "--out", str(out)])

@@ -90,10 +90,13 @@ def test_no_nan_gradient_at_singular_or_touching_states():
         obstacle_mask=jnp.ones((4, 1), bool),
         q0=q0,
     )
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    names = tu.all_parameters()  # every gain the paper's controller reads
+    theta = tu.gains_to_theta(base, names)
     loss, grad = tu.loss_and_grad(tu.Problem(), robot, base, theta, sc)
     assert np.isfinite(float(loss))
-    assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grad))
+    flat = tu.flatten_theta(grad, names)
+    assert np.all(np.isfinite(flat))
+    assert np.count_nonzero(flat) > 10  # the gains reach the loss
 
 
 @pytest.mark.slow
@@ -133,9 +136,11 @@ def test_tuning_lowers_the_held_out_loss(tmp_path, method):
 
 def test_cli_tune_writes_gains_history_and_held_out_summaries(tmp_path, capsys):
     args = ["tune", "--out", str(tmp_path), "--iterations", "2", "--n-train", "8", "--n-val", "8", "--n-test", "8"]
-    args += ["--batch-size", "4", "--horizon", "100", "--validate-every", "1", "--no-progress"]
+    args += ["--batch-size", "4", "--horizon", "100", "--validate-every", "1", "--no-progress", "--parameters", "all"]
     assert main(args) == 0
     assert "held-out success rate" in capsys.readouterr().out
+    history = json.loads((tmp_path / "history.json").read_text())
+    assert tuple(history["config"]["parameters"]) == tu.all_parameters(tu.Problem())  # every gain the law reads
     for name in ("gains.json", "history.json", "summary.json", "summary_defaults.json"):
         assert (tmp_path / name).exists(), name
     summary = json.loads((tmp_path / "summary_defaults.json").read_text())
@@ -147,7 +152,7 @@ def test_cli_tune_writes_gains_history_and_held_out_summaries(tmp_path, capsys):
     assert summary["n"] == 8 and summary["success_rate"] == again["success_rate"]
     assert summary["tracking_rmse_mean"] == pytest.approx(again["tracking_rmse_mean"], rel=1e-6)
     with pytest.raises(SystemExit):
-        main(["tune", "--out", str(tmp_path / "x"), "--parameters", "W,Mx"])
+        main(["tune", "--out", str(tmp_path / "x"), "--parameters", "W,M_x"])
     assert "parameters" in capsys.readouterr().err
 
 
@@ -156,7 +161,8 @@ def test_non_finite_gradient_skips_the_step_and_never_writes_nan(tmp_path, monke
         return jnp.asarray(jnp.nan), jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), theta)
 
     monkeypatch.setattr(tu, "loss_and_grad", bad)
-    config = tu.TuneConfig(iterations=3, batch_size=4, n_train=8, n_val=8, horizon=50, validate_every=1)
+    # The sizes of the CLI test below, so the validation program is compiled once for both.
+    config = tu.TuneConfig(iterations=3, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=1)
     with pytest.warns(RuntimeWarning, match="step skipped"):
         history = tu.tune(config, tmp_path, progress=False)
     assert history["skipped_steps"] == 3
@@ -185,7 +191,7 @@ def test_tune_config_errors_name_the_field():
     with pytest.raises(ValueError, match="method"):
         tu.TuneConfig(method="adam")
     with pytest.raises(ValueError, match="parameters"):
-        tu.TuneConfig(parameters=("W", "Mx"))
+        tu.TuneConfig(parameters=("W", "M_x"))
     with pytest.raises(ValueError, match="batch_size"):
         tu.TuneConfig(batch_size=64, n_train=32)
     assert dataclasses.replace(tu.TuneConfig(), parameters=("W",)).parameters == ("W",)
@@ -193,8 +199,17 @@ def test_tune_config_errors_name_the_field():
 
 @pytest.mark.parametrize("method", ["grad", pytest.param("cmaes", marks=pytest.mark.slow)])
 def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method):
+    # The sizes and parameters of the CLI test above, so the programs are compiled once for both.
     config = tu.TuneConfig(
-        method=method, iterations=6, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=2, popsize=4
+        method=method,
+        iterations=6,
+        batch_size=4,
+        n_train=8,
+        n_val=8,
+        horizon=100,
+        validate_every=2,
+        popsize=4,
+        parameters=tu.all_parameters(),
     )
     whole = tu.tune(config, tmp_path / "whole", progress=False)
     calls = {"n": 0}

@@ -1,0 +1,71 @@
+"""The tuned parameters: every field of Gains through an unconstrained variable that keeps it valid."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmobman as jm
+from jaxmobman import tuning as tu
+from jaxmobman.controllers import make_controller
+
+
+def _concrete(gains: jm.Gains) -> jm.Gains:
+    """The gains as a user would load them: every check of Gains runs on concrete values."""
+    return jm.Gains.from_dict(gains.to_dict())
+
+
+def test_theta_round_trips_every_gain():
+    base = jm.Gains()
+    theta = tu.gains_to_theta(base, tu.GAIN_FIELDS)
+    back = tu.theta_to_gains(base, theta)
+    for name in tu.GAIN_FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(back, name)), np.asarray(getattr(base, name)), rtol=1e-5)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_every_theta_gives_valid_gains(seed):
+    # Far from the defaults in every direction (thresholds' and fractions' logits moved by up to
+    # ~15, positive gains by factors up to ~e^6): the orderings stop < on < off <= influence and
+    # the fractions in (0, 1] hold, so Gains accepts the values.
+    base = jm.Gains()
+    theta = tu.gains_to_theta(base, tu.GAIN_FIELDS)
+    rng = np.random.default_rng(seed)
+
+    def spread(name):
+        return 5.0 if name in tu.BELOW or name in tu.FRACTIONS else 2.0
+
+    wild = {k: v + jnp.asarray(rng.normal(0.0, spread(k), np.shape(v)), v.dtype) for k, v in theta.items()}
+    gains = _concrete(tu.theta_to_gains(base, wild))
+    assert float(gains.obstacle_stop) < float(gains.obstacle_on) < float(gains.obstacle_off)
+    assert float(gains.obstacle_off) <= float(gains.obstacle_influence)
+    assert float(gains.joint_stop) < float(gains.joint_margin_on) < float(gains.joint_margin_off)
+    assert float(gains.joint_margin_off) <= float(gains.joint_influence)
+    for name in tu.FRACTIONS:
+        assert 0.0 < float(getattr(gains, name)) <= 1.0
+
+
+def test_an_untuned_threshold_keeps_its_ratio_to_a_tuned_parent():
+    base = jm.Gains()
+    theta = tu.gains_to_theta(base, ("obstacle_influence",))
+    theta["obstacle_influence"] = theta["obstacle_influence"] + jnp.log(0.5)  # halve the influence
+    gains = _concrete(tu.theta_to_gains(base, theta))
+    assert float(gains.obstacle_influence) == pytest.approx(0.5 * float(base.obstacle_influence), rel=1e-5)
+    for name in ("obstacle_off", "obstacle_on", "obstacle_stop"):
+        assert float(getattr(gains, name)) == pytest.approx(0.5 * float(getattr(base, name)), rel=1e-5)
+    assert float(gains.joint_margin_on) == float(base.joint_margin_on)  # another chain: untouched
+
+
+def test_all_parameters_are_the_gains_each_controller_reads():
+    paper = tu.all_parameters(tu.Problem())
+    assert "qp_task_weight" not in paper  # the paper's law does not read it
+    assert {"W", "K", "alpha_max", "Mx", "obstacle_on", "joint_stop", "tangent_eps"} <= set(paper)
+    original = tu.all_parameters(tu.Problem(exact=jm.PaperController.original()))
+    assert "obstacle_stop" not in original and "tangent_eps" not in original  # fixes beyond the paper
+    qp = tu.all_parameters(tu.Problem(exact=make_controller("qp")))
+    assert "qp_task_weight" in qp and "tangential_gain" not in qp
+    assert set(tu.all_parameters(tu.Problem(exact=make_controller("paper-qp")))) == set(tu.GAIN_FIELDS)
+
+
+def test_unknown_parameters_are_refused_with_the_allowed_names():
+    with pytest.raises(ValueError, match="fields of Gains"):
+        tu.TuneConfig(parameters=("W", "gain_of_nothing"))

@@ -1,0 +1,82 @@
+"""The tuning study's aggregate: intervals over seeds, pooled success, the gradient's reach."""
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from jaxmobman.metrics import wilson_interval
+from jaxmobman.tuning_study import _reached, format_study, summarize_study, t_interval
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(seed, losses, cmaes_rollouts=1000, grad_curve=()):
+    table = {
+        m: {"loss": loss, "success_rate": rate, "rollouts": rollouts}
+        for m, (loss, rate, rollouts) in zip(("defaults", "grad", "cmaes", "random"), losses)
+    }
+    table["cmaes"]["rollouts"] = cmaes_rollouts
+    curve = [{"rollouts": r, "test_loss": loss} for r, loss in grad_curve]
+    return {"set": "s", "iterations": 10, "seed": seed, "result": {"table": table}, "curves": {"grad": curve}}
+
+
+def test_t_interval_is_students():
+    mean, lo, hi = t_interval([1.0, 2.0, 4.0])
+    half = stats.t.ppf(0.975, 2) * np.std([1.0, 2.0, 4.0], ddof=1) / math.sqrt(3)
+    assert mean == pytest.approx(7 / 3) and lo == pytest.approx(7 / 3 - half) and hi == pytest.approx(7 / 3 + half)
+    assert t_interval([5.0]) == (5.0, 5.0, 5.0)
+
+
+def test_reached_is_the_first_point_at_or_below_the_target():
+    curve = [{"rollouts": 0, "test_loss": 3.0}, {"rollouts": 64, "test_loss": 2.0}, {"rollouts": 128, "test_loss": 1.0}]
+    assert _reached(curve, 2.0) == 64 and _reached(curve, 0.5) is None
+
+
+def test_summary_pools_success_and_pairs_the_loss_difference_by_seed():
+    n_test = 100
+    runs = [
+        _run(0, [(1.0, 0.90, 0), (0.6, 0.95, 320), (0.7, 0.93, 1600), (0.9, 0.91, 1600)], 1600, [(0, 1.0), (160, 0.7)]),
+        _run(1, [(2.0, 0.80, 0), (1.5, 0.85, 320), (1.4, 0.86, 1600), (1.9, 0.81, 1600)], 1600, [(0, 2.0), (320, 1.5)]),
+    ]
+    study = summarize_study(runs, {"s": ("W",)}, n_test)
+    row = study["rows"][0]
+    grad = row["methods"]["grad"]
+    assert grad["test_loss"] == [0.6, 1.5] and grad["test_loss_mean"] == pytest.approx(1.05)
+    assert grad["success_rate"] == pytest.approx(0.90)  # (95 + 85) / 200
+    assert grad["success_ci95"] == pytest.approx(list(wilson_interval(180, 200)))
+    reach = {s["seed"]: s for s in row["grad_vs_cmaes"]}
+    assert reach[0]["grad_rollouts_to_reach_cmaes"] == 160 and reach[0]["fraction_of_cmaes_rollouts"] == 0.1
+    assert reach[1]["grad_rollouts_to_reach_cmaes"] is None  # 1.5 never reaches CMA-ES's 1.4
+    diff = row["grad_minus_cmaes_test_loss"]
+    assert diff["mean"] == pytest.approx(0.0)  # -0.1 and +0.1
+    assert diff["ci95"][0] < 0 < diff["ci95"][1]
+    text = format_study(study)
+    assert "seed 0: 0.100" in text and "seed 1: not reached" in text
+
+
+def test_experiment_refuses_bad_flags():
+    script = [sys.executable, str(ROOT / "experiments" / "tune_compare.py")]
+    bad = subprocess.run([*script, "--seeds", "a,b"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--seeds" in bad.stderr and "integers" in bad.stderr
+    bad = subprocess.run([*script, "--sets", "W,gain_of_nothing"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "fields of Gains" in bad.stderr
+
+
+@pytest.mark.slow  # about two minutes: every method's programs compiled at a tiny size
+def test_study_runs_end_to_end_and_resumes(tmp_path):
+    args = [sys.executable, str(ROOT / "experiments" / "tune_compare.py"), "--out", str(tmp_path), "--seeds", "0"]
+    args += ["--iterations", "2", "--sets", "W,K,alpha_max", "--n-train", "8", "--n-val", "8", "--n-test", "16"]
+    args += ["--horizon", "60", "--batch-size", "4", "--validate-every", "1", "--no-progress"]
+    first = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    assert first.returncode == 0, first.stderr[-2000:]
+    for name in ("study.json", "study_curves.png", "W_K_alpha_max/it2/seed0/held_out_curves.json"):
+        assert (tmp_path / name).exists(), name
+    before = (tmp_path / "study.json").read_text()
+    again = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (tmp_path / "study.json").read_text() == before  # the finished runs are read back, not redone
