@@ -1,0 +1,322 @@
+"""Where the sweep program spends a control step: kernels, transcendentals, time per part of the law.
+
+    python benchmarks/profile_sweep.py [--controller paper] [--n 128] [--horizon 500] [--out FILE]
+
+In one process, on one device, float32, for the program a sweep runs on one device's slice of a
+chunk (``n`` scenarios, the default chunk of 256 over two devices gives 128):
+
+1. **What XLA made of it** (the optimised HLO of the compiled program): the kernels (fusions and
+   other thunks) the scan body runs per control step, the inner actuator loop counted once per
+   substep, and the transcendental operations per step (sine, cosine, exponentials, logarithms,
+   square roots, divisions), each an elementwise loop over the scenarios.
+2. **Where the time goes**: every function of the controller, constraint, plant and kinematics
+   modules is wrapped in a ``jax.named_scope`` while the program is traced (this script only; the
+   compiled code is the same), the program runs once under ``jax.profiler``, and the kernels'
+   time is summed by the outermost scope below the controller's and plant's ``step``.
+3. **One core or two**: the rate of the same compiled program with the process pinned to one core,
+   and free to use every core (one XLA device runs its kernels on a pool of threads).
+
+The profile needs ``XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true``, which the script sets before
+JAX starts. Timings under the profiler are inflated; compare the shares, not the seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import functools
+import glob
+import importlib
+import inspect
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:
+    sys.path.insert(0, str(HERE.parent))
+
+#: Modules whose functions get a named scope (the law, its constraints, the plant, the kinematics).
+SCOPED = (
+    "jaxmobman.controllers.paper",
+    "jaxmobman.controllers.qp",
+    "jaxmobman.plants.kinematic",
+    "jaxmobman.setpoint",
+    "jaxmobman.arbitration",
+    "jaxmobman.constraints.base",
+    "jaxmobman.constraints.obstacle",
+    "jaxmobman.constraints.joint_limit",
+    "jaxmobman.constraints.manipulability",
+    "jaxmobman.linalg",
+    "jaxmobman.kinematics",
+    "jaxmobman.control",
+    "jaxmobman.qp",
+    "jaxmobman.metrics",
+)
+#: HLO operations counted as transcendental (or as costly as one).
+TRANSCENDENTAL = (
+    "sine",
+    "cosine",
+    "exponential",
+    "exponential-minus-one",
+    "log",
+    "log-plus-one",
+    "sqrt",
+    "rsqrt",
+    "atan2",
+    "tanh",
+    "logistic",
+    "power",
+    "divide",
+)
+_PREFIX = "S:"
+
+
+def install_scopes() -> None:
+    """Wrap every function and method of :data:`SCOPED` in a named scope ``S:module.name`` (and
+    rebind the names other modules imported), so the kernels can be attributed to the law's parts."""
+    import jax
+
+    def wrap(fn, name):
+        @functools.wraps(fn)
+        def scoped(*args, **kwargs):
+            with jax.named_scope(_PREFIX + name):
+                return fn(*args, **kwargs)
+
+        return scoped
+
+    wrapped = {}
+    for module_name in SCOPED:
+        module = importlib.import_module(module_name)
+        short = module_name.rsplit(".", 1)[-1]
+        for key, value in list(vars(module).items()):
+            if inspect.isfunction(value) and value.__module__ == module_name:
+                wrapped[(module_name, key)] = wrap(value, f"{short}.{key}")
+                setattr(module, key, wrapped[(module_name, key)])
+            elif inspect.isclass(value) and value.__module__ == module_name:
+                for attr, fn in list(vars(value).items()):
+                    if inspect.isfunction(fn) and not attr.startswith("__"):
+                        setattr(value, attr, wrap(fn, f"{short}.{value.__name__}.{attr}"))
+    for module_name in SCOPED:  # names imported from another scoped module
+        module = importlib.import_module(module_name)
+        for key, value in list(vars(module).items()):
+            if inspect.isfunction(value) and (value.__module__, value.__name__) in wrapped:
+                setattr(module, key, wrapped[(value.__module__, value.__name__)])
+
+
+def _computations(hlo: str) -> dict[str, list[str]]:
+    comps, current = {}, None
+    for line in hlo.splitlines():
+        head = re.match(r"^(ENTRY )?%(\S+) .*\{$", line)
+        if head:
+            current = head.group(2)
+            comps[current] = []
+        elif line.startswith("}"):
+            current = None
+        elif current is not None:
+            comps[current].append(line)
+    return comps
+
+
+def _op(line: str) -> str | None:
+    found = re.search(r"= .*? ([a-z][\w-]*)\(", line.split(", metadata")[0])
+    return found.group(1) if found else None
+
+
+def hlo_counts(hlo: str, substeps: int) -> dict:
+    """Kernels and transcendental operations per control step of the outer scan's body."""
+    comps = _computations(hlo)
+
+    def body_of(line):
+        return re.search(r"body=%([^,\s]+)", line).group(1)
+
+    def trip(line):
+        found = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+        return int(found.group(1)) if found else None
+
+    def count(name, weight=1) -> collections.Counter:
+        total = collections.Counter()
+        for line in comps[name]:
+            op = _op(line)
+            if op is None or op in ("parameter", "constant", "get-tuple-element", "tuple", "bitcast"):
+                continue
+            if op == "while":
+                n = trip(line) or substeps
+                total += count(body_of(line), weight * n)
+                continue
+            if op in ("fusion", "call"):
+                callee = re.search(r"(calls|to_apply)=%([^,\s]+)", line).group(2)
+                total["kernels"] += weight
+                for inner in comps[callee]:
+                    inner_op = _op(inner)
+                    if inner_op in TRANSCENDENTAL:
+                        total[inner_op] += weight
+                continue
+            total["kernels"] += weight
+            if op in TRANSCENDENTAL:
+                total[op] += weight
+        return total
+
+    # The outer scan: the while loop of the entry computation with the longest body.
+    entry = next(name for name in comps if name.startswith("main") or name.startswith("ENTRY"))
+    whiles = [line for name in comps for line in comps[name] if _op(line) == "while"]
+    bodies = {body_of(line) for line in whiles}
+    inner = {body_of(line) for name in bodies for line in comps[name] if _op(line) == "while"}
+    outer = [b for b in bodies if b not in inner]
+    del entry
+    body = max(outer, key=lambda b: len(comps[b]))
+    counts = count(body)
+    return {"kernels_per_step": counts.pop("kernels", 0), "transcendentals_per_step": dict(counts)}
+
+
+def _profile(compiled, args, n: int, horizon: int, hlo: str) -> dict:
+    import jax
+    from jax._src.lib import _profile_data
+
+    scopes = {}
+    for line in hlo.splitlines():
+        head = re.match(r"\s*(ROOT )?%([\w.\-]+) = ", line)
+        name = re.search(r'op_name="([^"]+)"', line)
+        if head and name:
+            scopes[head.group(2)] = [s[len(_PREFIX) :] for s in name.group(1).split("/") if s.startswith(_PREFIX)]
+    with tempfile.TemporaryDirectory() as folder:
+        with jax.profiler.trace(folder):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            wall = time.perf_counter() - t0
+        (path,) = glob.glob(folder + "/**/*.xplane.pb", recursive=True)
+        data = _profile_data.ProfileData.from_file(path)
+    by_part, unscoped, events = collections.Counter(), collections.Counter(), 0
+    for plane in data.planes:
+        for line in plane.lines:
+            if not line.name.startswith("tf_XLAEigen"):
+                continue
+            for event in line.events:
+                if event.name.startswith(("ThunkExecutor", "while", "end: ")):
+                    continue
+                events += 1
+                path = scopes.get(event.name, [])
+                # The outermost scope below a step (the law's parts, the plant's loop).
+                inner = [s for s in path if not s.endswith((".step", ".law_terms"))]
+                if path:
+                    by_part[inner[0] if inner else path[0]] += event.duration_ns
+                else:  # outside the law and the plant: the scan's carries and outputs, the metrics
+                    kind = re.sub(r"[._]\d+$", "", event.name)
+                    unscoped[kind] += event.duration_ns
+                    by_part["(outside the law: carries, trajectory, metrics)"] += event.duration_ns
+    total = sum(by_part.values())
+    return {
+        "profiled_wall_s": wall,
+        "kernel_events_per_step": events / horizon,
+        "share_by_part": {k: v / total for k, v in by_part.most_common()},
+        "outside_the_law_by_kernel": {k: v / total for k, v in unscoped.most_common(8)},
+    }
+
+
+def _rate(compiled, args, steps: int, repeats: int) -> float:
+    import jax
+
+    best = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best.append(time.perf_counter() - t0)
+    return steps / min(best)
+
+
+def run(controller: str = "paper", n: int = 128, horizon: int = 500, repeats: int = 3, log=print) -> dict:
+    install_scopes()
+    import jax
+
+    import jaxmobman as jm
+    from jaxmobman.closed_loop import _batched
+    from jaxmobman.controllers import make_controller
+    from jaxmobman.scenario import GeneratorConfig
+    from jaxmobman.sweep import sweep_function
+
+    robot, gains, plant = jm.Robot(), jm.Gains(), jm.KinematicPlant()
+    config = GeneratorConfig(horizon=horizon)
+    scenarios = jm.random_scenarios(jax.random.key(0), n, config, robot)
+    fn = _batched(sweep_function(plant, make_controller(controller), config.dt), 2)
+    t0 = time.perf_counter()
+    compiled = fn.lower(scenarios, robot, gains).compile()
+    compile_s = time.perf_counter() - t0
+    args = (scenarios, robot, gains)
+    jax.block_until_ready(compiled(*args))
+    hlo = compiled.as_text()
+    record = {
+        "benchmark": "profile_sweep",
+        "controller": controller,
+        "n": n,
+        "horizon": horizon,
+        "dtype": "float32",
+        "compile_s": compile_s,
+        **hlo_counts(hlo, plant.substeps),
+    }
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    record["steps_per_s_free"] = _rate(compiled, args, n * horizon, repeats)
+    if len(cores) > 1:
+        os.sched_setaffinity(0, cores[:1])
+        try:
+            record["steps_per_s_one_core"] = _rate(compiled, args, n * horizon, repeats)
+        finally:
+            os.sched_setaffinity(0, cores)
+    record.update(_profile(compiled, args, n, horizon, hlo))
+    log(format_record(record))
+    return record
+
+
+def format_record(r: dict) -> str:
+    t = r["transcendentals_per_step"]
+    lines = [
+        f"{r['controller']}: N = {r['n']} on one device, T = {r['horizon']}, compile {r['compile_s']:.1f} s",
+        f"kernels per control step: {r['kernels_per_step']} in the HLO, "
+        f"{r['kernel_events_per_step']:.0f} run under the profiler",
+        "transcendentals per control step: " + ", ".join(f"{k} {v}" for k, v in sorted(t.items())),
+        f"rate, one device: {r['steps_per_s_free'] / 1e6:.2f} M steps/s free"
+        + (f", {r['steps_per_s_one_core'] / 1e6:.2f} M pinned to one core" if "steps_per_s_one_core" in r else ""),
+        "share of kernel time by part of the step:",
+    ]
+    lines += [f"  {share:6.1%}  {part}" for part, share in list(r["share_by_part"].items())[:20]]
+    lines.append(
+        "outside the law, by kernel: " + ", ".join(f"{k} {v:.1%}" for k, v in r["outside_the_law_by_kernel"].items())
+    )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="benchmarks/profile_sweep.py", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--controller", default="paper")
+    parser.add_argument("--n", type=int, default=128, help="scenarios on the device (default 128)")
+    parser.add_argument("--horizon", type=int, default=500)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default="runs/profile_sweep.json")
+    args = parser.parse_args(argv)
+    for name in ("n", "horizon", "repeats"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} = {getattr(args, name)}: expected an integer >= 1")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_enable_xprof_traceme" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_enable_xprof_traceme=true".strip()
+    from jaxmobman.cli import configure_host_devices
+
+    configure_host_devices(1)
+    from jaxmobman.controllers import CONTROLLERS
+
+    if args.controller not in CONTROLLERS:
+        parser.error(f"--controller = {args.controller!r}: expected one of {sorted(CONTROLLERS)}")
+    record = run(args.controller, args.n, args.horizon, args.repeats)
+    from jaxmobman._util import atomic_write
+
+    out = Path(args.out)
+    atomic_write(out, lambda f: f.write(json.dumps(record, indent=2).encode()))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
