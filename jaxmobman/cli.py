@@ -207,7 +207,12 @@ def build_parser() -> argparse.ArgumentParser:
         "then DIR/summary.json (held-out, exact metrics, tuned gains) and DIR/summary_defaults.json.",
     )
     tn.add_argument("--out", required=True, help="output folder")
-    tn.add_argument("--method", default="grad", choices=["grad", "cmaes", "random"], help="optimiser (default grad)")
+    tn.add_argument(
+        "--method",
+        default="grad",
+        choices=["grad", "smoothed", "cmaes", "random"],
+        help="optimiser (default grad; smoothed: Adam on a randomised-smoothing gradient of the exact loss)",
+    )
     tn.add_argument("--iterations", type=_positive_int("--iterations"), default=200, help="steps (default 200)")
     tn.add_argument("--n-train", type=_positive_int("--n-train"), default=512, help="training scenarios (512)")
     tn.add_argument("--n-val", type=_positive_int("--n-val"), default=256, help="validation scenarios (256)")

@@ -166,7 +166,7 @@ def _finish(fig, path):
     return fig
 
 
-_METHOD_COLOURS = {"grad": "tab:blue", "cmaes": "tab:red", "random": "tab:gray"}
+_METHOD_COLOURS = {"grad": "tab:blue", "smoothed": "tab:green", "cmaes": "tab:red", "random": "tab:gray"}
 
 
 def tuning_curves_figure(histories: dict, path: str | Path | None = None):

@@ -94,7 +94,9 @@ BELOW = {
 RATIO_MAX = 1.0 - 1e-3
 #: Smallest starting value of a gain mapped by a logarithm or a logit (a gain of 0 starts here).
 _TINY = 1e-6
-METHODS = ("grad", "cmaes", "random")
+METHODS = ("grad", "smoothed", "cmaes", "random")
+#: Radius (on theta) of the Gaussian smoothing of ``method="smoothed"``.
+SMOOTHING = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -572,7 +574,8 @@ def tune(
     bar = _progress(config.iterations, progress, config.method)
     if bar is not None:
         bar.update(loop["it"])
-    step = {"grad": _grad_steps, "cmaes": _cmaes_steps, "random": _random_steps}[config.method]
+    step = {"grad": _grad_steps, "smoothed": _smoothed_steps, "cmaes": _cmaes_steps, "random": _random_steps}
+    step = step[config.method]
     stopped_early = step(config, problem, robot, base, theta, train, rng, state, history, validate, bar, loop)
     if bar is not None:
         bar.close()
@@ -662,6 +665,8 @@ def compare_methods(
         "grad": TuneConfig(method="grad", iterations=iterations, validate_every=validate_every, **common),
         "cmaes": TuneConfig(method="cmaes", iterations=generations, validate_every=every, **common),
         "random": TuneConfig(method="random", iterations=generations, validate_every=every, **common),
+        # The smoothed gradient (forward rollouts only) gets the gradient-free methods' budget.
+        "smoothed": TuneConfig(method="smoothed", iterations=generations, validate_every=every, **common),
     }
     histories, held = {}, {}
     for name, config in configs.items():
@@ -818,6 +823,45 @@ def _random_steps(config, problem, robot, base, theta, train, rng, state, histor
         if it % config.validate_every == 0 or it == config.iterations:
             loop.update(best_x=best_x, best_loss=best_loss)
             if validate(it, unflatten_theta(best_x, theta, config.parameters), float(np.mean(losses))):
+                return True
+    return False
+
+
+def smoothed_gradient(plus: np.ndarray, minus: np.ndarray, eps: np.ndarray, sigma: float) -> np.ndarray:
+    """The antithetic randomised-smoothing estimate of the gradient of ``E L(x + sigma eps)`` from
+    the losses at ``x + sigma eps_k`` (``plus``) and ``x - sigma eps_k`` (``minus``), ``eps`` (K, n)."""
+    return ((np.asarray(plus) - np.asarray(minus))[:, None] * eps).sum(axis=0) / (2 * sigma * len(eps))
+
+
+def _smoothed_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, loop) -> bool:
+    r"""Adam on a randomised-smoothing gradient of the exact loss, which sees the arbitration's
+    switches (the loss is evaluated, never differentiated, so nothing explodes):
+
+    .. math:: g = \frac{1}{2\sigma K}\sum_{k=1}^{K} \big(L(\theta + \sigma\epsilon_k)
+              - L(\theta - \sigma\epsilon_k)\big)\,\epsilon_k,\qquad \epsilon_k \sim N(0, I),
+
+    the gradient of :math:`E_\epsilon L(\theta + \sigma\epsilon)` with :math:`\sigma` =
+    :data:`SMOOTHING`; variance reduced by antithetic pairs and by scoring every candidate on the
+    same minibatch. ``popsize`` candidates (``popsize // 2`` pairs, at least one) per step."""
+    optimizer = optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(config.learning_rate))
+    x = loop.get("x", flatten_theta(theta, config.parameters))
+    opt_state = loop.get("opt_state") or optimizer.init(jnp.asarray(x, jnp.float32))
+    pairs = max(1, config.popsize // 2)
+    for it in range(loop["it"] + 1, config.iterations + 1):
+        eps = rng.normal(size=(pairs, x.size))
+        xs = [x + SMOOTHING * e for e in eps] + [x - SMOOTHING * e for e in eps]
+        batch = _minibatch(train, rng, config.batch_size)
+        losses = _evaluate_population(config, problem, robot, base, theta, xs, batch)
+        state["rollouts"] += config.batch_size * len(xs)
+        grad = smoothed_gradient(losses[:pairs], losses[pairs:], eps, SMOOTHING)
+        updates, opt_state = optimizer.update(jnp.asarray(grad, jnp.float32), opt_state)
+        x = x + np.asarray(updates, np.float64)
+        if bar is not None:
+            bar.set_postfix_str(f"loss {float(np.mean(losses)):.4g}")
+            bar.update(1)
+        if it % config.validate_every == 0 or it == config.iterations:
+            loop.update(x=x, opt_state=opt_state)
+            if validate(it, unflatten_theta(x, theta, config.parameters), float(np.mean(losses))):
                 return True
     return False
 

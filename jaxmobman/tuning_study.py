@@ -3,6 +3,7 @@
 :func:`run_study` repeats :func:`jaxmobman.tuning.compare_methods` (gradient, CMA-ES, random
 search; the gradient-free methods given ``budget_ratio`` times the gradient's rollouts) for every
 seed, every gradient budget and every parameter set, each in its own folder (every run resumes).
+(and the randomised-smoothing gradient, ``method="smoothed"``, with the gradient-free budget).
 For each run it also draws the **held-out learning curve** of each method: the held-out loss of
 the gains the method would hand over at that point (the best so far on the validation set)
 against the training rollouts spent. The held-out set is the one :func:`~jaxmobman.tuning.held_out`
@@ -41,7 +42,7 @@ from jaxmobman.tuning import (
     evaluate,
 )
 
-METHODS = ("grad", "cmaes", "random")
+METHODS = ("grad", "smoothed", "cmaes", "random")
 
 
 def t_interval(values) -> tuple[float, float, float]:
@@ -144,7 +145,7 @@ def run_study(
                 test = random_scenarios(
                     jax.random.key(seed), n_test, GeneratorConfig(horizon=horizon), robot, start=n_train + n_val
                 )
-                curves = {m: held_out_curve(result["histories"][m], problem, robot, test) for m in METHODS}
+                curves = {m: held_out_curve(h, problem, robot, test) for m, h in result["histories"].items()}
                 _write_json(folder / "held_out_curves.json", curves)
                 runs.append({"set": label, "iterations": its, "seed": seed, "result": result, "curves": curves})
     study = summarize_study(runs, parameter_sets, n_test)
@@ -174,7 +175,7 @@ def summarize_study(runs: list[dict], parameter_sets: dict, n_test: int) -> dict
     rows = []
     for (label, its), members in groups.items():
         row = {"set": label, "parameters": list(parameter_sets[label]), "iterations": its, "methods": {}}
-        for method in ("defaults", *METHODS):
+        for method in (m for m in ("defaults", *METHODS) if all(m in r["result"]["table"] for r in members)):
             cells = [m["result"]["table"][method] for m in members]
             mean, lo, hi = t_interval([c["loss"] for c in cells])
             wins = sum(round(c["success_rate"] * n_test) for c in cells)

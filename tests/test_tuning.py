@@ -116,7 +116,7 @@ def test_train_step_compiles_once(key):
 # test_cli_tune_writes_gains_history_and_held_out_summaries; that each method lowers the held-out
 # loss is checked with the slow cases.
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["grad", "cmaes", "random"])
+@pytest.mark.parametrize("method", ["grad", "smoothed", "cmaes", "random"])
 def test_tuning_lowers_the_held_out_loss(tmp_path, method):
     config = tu.TuneConfig(
         method=method, iterations=12, batch_size=16, n_train=32, n_val=32, horizon=300, validate_every=4, popsize=4
@@ -197,7 +197,22 @@ def test_tune_config_errors_name_the_field():
     assert dataclasses.replace(tu.TuneConfig(), parameters=("W",)).parameters == ("W",)
 
 
-@pytest.mark.parametrize("method", ["grad", pytest.param("cmaes", marks=pytest.mark.slow)])
+def test_smoothed_gradient_estimates_the_gradient():
+    rng = np.random.default_rng(0)
+    a, x = np.array([1.0, -2.0, 0.5]), np.array([0.3, 0.1, -0.2])
+
+    def loss(y):  # a quadratic: the smoothed gradient equals the true one, 2 a * y
+        return np.sum(a * y**2, axis=-1)
+
+    eps = rng.normal(size=(20000, 3))
+    g = tu.smoothed_gradient(loss(x + 0.1 * eps), loss(x - 0.1 * eps), eps, 0.1)
+    np.testing.assert_allclose(g, 2 * a * x, atol=0.03)
+    # Across a step of the loss (a switch) it sees the jump, where a derivative sees nothing.
+    g = tu.smoothed_gradient(np.heaviside(0.1 * eps[:, 0], 0), np.heaviside(-0.1 * eps[:, 0], 0), eps, 0.1)
+    assert g[0] == pytest.approx(1 / (0.1 * np.sqrt(2 * np.pi)), rel=0.05)  # the step's smoothed slope
+
+
+@pytest.mark.parametrize("method", ["grad", "smoothed", pytest.param("cmaes", marks=pytest.mark.slow)])
 def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method):
     # The sizes and parameters of the CLI test above, so the programs are compiled once for both.
     config = tu.TuneConfig(
