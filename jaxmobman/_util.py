@@ -176,6 +176,16 @@ def safe_div(num: jax.Array, den: jax.Array, tiny: float = 1e-12) -> jax.Array:
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
 
+def unstack(x: jax.Array) -> tuple[jax.Array, ...]:
+    """The entries of a vector as a tuple of scalars, read by one ``split``.
+
+    Indexing a vector ``x[i]`` at many places costs little forward, but in reverse mode each index
+    becomes a vector of zeros holding one cotangent, and all of them are summed; read once with
+    this, the cotangents are gathered by one concatenation.
+    """
+    return tuple(jnp.squeeze(part, 0) for part in jnp.split(x, x.shape[0]))
+
+
 def ordered_sum(x: jax.Array, axis: int = 0) -> jax.Array:
     """Sum along ``axis`` by a fixed pairwise tree of elementwise additions.
 

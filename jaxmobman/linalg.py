@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import jax
 import jax.numpy as jnp
 
+from jaxmobman._util import unstack
 from jaxmobman.kinematics import (
     ArmTerms,
     arm_terms,
@@ -66,6 +67,9 @@ class Form(Protocol):
 
     name: str
 
+    def configuration(self, q: jax.Array) -> Any:
+        """``q`` (7,) as the law reads it: scalars (indexed ``q[i]``) or the array."""
+
     def pseudo_inverse(self, robot: Robot, gains, q: jax.Array, arm: ArmTerms) -> tuple[Any, Any, Any]:
         r"""``(jbar, jstar, null)``: :math:`\bar J`, :math:`\bar J^\star_{M_x}` and :math:`I - \bar J^\star \bar J`."""
 
@@ -89,6 +93,10 @@ class ScalarForm:
     """Matrices as tuples of rows of scalars (see the module docstring)."""
 
     name = "scalar"
+
+    def configuration(self, q):
+        # One read of q: in reverse mode its cotangents are gathered once (_util.unstack).
+        return q if isinstance(q, tuple) else unstack(q)
 
     def pseudo_inverse(self, robot, gains, q, arm):
         cols = jbar_columns(arm)
@@ -136,6 +144,9 @@ class MatrixForm:
     """Matrices as arrays, gradients by autodiff (see the module docstring)."""
 
     name = "matrix"
+
+    def configuration(self, q):
+        return q
 
     def pseudo_inverse(self, robot, gains, q, arm):
         del arm

@@ -165,7 +165,7 @@ class PaperController:
 
     def measure(self, robot: Robot, q: jax.Array) -> ArmTerms:
         """The trigonometric terms of ``q`` (7,) the step needs (:func:`~jaxmobman.kinematics.arm_terms`)."""
-        return arm_terms(robot, q)
+        return arm_terms(robot, self.form.configuration(q))
 
     def step(
         self,
@@ -219,6 +219,7 @@ class PaperController:
         ``jax.jacobian``); the tests check that both give the same trajectories.
         """
         form = self.form
+        q = form.configuration(q)
         arm = self.measure(robot, q) if arm is None else arm
         xi = jnp.stack(end_effector_xy(q, arm))
         _, jstar, null = form.pseudo_inverse(robot, gains, q, arm)  # J̄* (Remark 1), I - J̄*J̄

@@ -31,6 +31,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxmobman._util import unstack
 from jaxmobman.plants.protocol import PlantOutput
 from jaxmobman.robot import Robot
 
@@ -125,13 +126,14 @@ class KinematicPlant:
         decay = math.exp(-h / self.motor_tau)
         r, b = robot.wheel_radius, robot.half_track
         rated_speed, rated_accel = actuator_ratings(robot)
-        ref = u_to_actuators(robot, u)
-        speed = [state.speed[i] for i in range(4)]
-        integral = [state.integral[i] for i in range(4)]
+        # Every vector read once (unstack): in reverse mode, cotangents gathered by one concatenation.
+        ref = u_to_actuators(robot, unstack(u))
+        speed = list(unstack(state.speed))
+        integral = list(unstack(state.integral))
         c_max = [self.drive_headroom * rated_speed[i] for i in range(4)]
         z_max = [0.5 * rated_speed[i] / self.ki if self.ki > 0 else 0.0 * rated_speed[i] for i in range(4)]
         dw_max = [self.accel_headroom * rated_accel[i] * h for i in range(4)]
-        pose = tuple(state.q[i] for i in range(7))
+        pose = unstack(state.q)
         excess = tuple(jnp.zeros_like(speed[0]) for _ in range(4))  # largest |change| - dw_max seen
 
         def substep(carry, _):
