@@ -228,6 +228,31 @@ def study_curves_figure(runs: list[dict], path: str | Path | None = None):
     return _finish(fig, path)
 
 
+def controllers_transfer_figure(result: dict, path: str | Path | None = None):
+    """Held-out success (95 % Wilson intervals) of every controller with its default and its tuned
+    gains, on the kinematic tier and on C MuJoCo (:func:`jaxmobman.tuning_study.tune_controllers`)."""
+    names = list(result["controllers"])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    for ax, tier in zip(axes, ("kinematic", "mujoco")):
+        for j, (label, colour) in enumerate((("defaults", "tab:gray"), ("tuned", "tab:blue"))):
+            x = np.arange(len(names)) + (j - 0.5) * 0.35
+            cells = [result["controllers"][n][f"{tier}_{label}"] for n in names]
+            y = np.array([c["success_rate"] for c in cells])
+            lo = y - np.array([c["success_ci95"][0] for c in cells])
+            hi = np.array([c["success_ci95"][1] for c in cells]) - y
+            ax.bar(x, y, 0.35, color=colour, label=label, alpha=0.8)
+            ax.errorbar(x, y, yerr=[lo, hi], fmt="none", ecolor="k", capsize=3, lw=1)
+        ax.set_xticks(np.arange(len(names)), names)
+        n = result["n_test"] if tier == "kinematic" else result["n_mujoco"]
+        ax.set_title(f"{tier} tier, {n} held-out scenarios", fontsize=9)
+        ax.set_ylim(max(0.0, ax.get_ylim()[0]), 1.01)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].set_ylabel("success rate (95 % interval)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
 def factorial_rates_figure(
     rows: list[dict],
     x: str,

@@ -236,3 +236,138 @@ def format_study(study: dict) -> str:
             "to reach its final held-out loss: " + "; ".join(parts)
         )
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# Every controller tuned, and its gains carried over to the C MuJoCo tier
+# --------------------------------------------------------------------------------------------------
+
+
+def evaluate_tier(problem: Problem, robot: Robot, gains: Gains, scenarios, tier: str) -> tuple[dict, np.ndarray]:
+    """``(summary, success)``: the exact metrics summary of ``gains`` on ``scenarios`` with
+    ``problem``'s controller on a tier, and each scenario's success (N,). ``"kinematic"`` also
+    gives the surrogate loss; ``"mujoco"`` runs on one JAX device, as the sweep runs it."""
+    from jaxmobman.closed_loop import map_chunks
+    from jaxmobman.controllers import constraint_names
+    from jaxmobman.metrics import summarize
+    from jaxmobman.plants import make_plant
+    from jaxmobman.sweep import metrics_function
+    from jaxmobman.tuning import _validation_fn
+
+    names = constraint_names(problem.exact_controller)
+    if tier == "kinematic":
+        metrics, losses = map_chunks(_validation_fn(problem, scenarios.dt), scenarios, 256, shared=(robot, gains))
+        summary = summarize(metrics, names)
+        summary["loss"] = float(np.mean(losses))
+    else:
+        fn = metrics_function(make_plant(tier, robot), problem.exact_controller, robot, gains, scenarios.dt)
+        metrics = map_chunks(fn, scenarios, 256, devices=jax.local_devices()[:1])
+        summary = summarize(metrics, names)
+    return summary, np.asarray(metrics.success, bool)
+
+
+def _paired(a: np.ndarray, b: np.ndarray) -> dict:
+    """How many scenarios each of two runs alone succeeds in (``a`` the defaults, ``b`` tuned)."""
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    return {"only_defaults": int(np.sum(a & ~b)), "only_tuned": int(np.sum(~a & b)), "both": int(np.sum(a & b))}
+
+
+def tune_controllers(
+    out: str | Path,
+    controllers: tuple[str, ...] = ("paper", "paper-2006", "qp", "paper-qp"),
+    generator: GeneratorConfig | None = None,
+    parameters: str | tuple[str, ...] = "all",
+    iterations: int = 60,
+    batch_size: int = 32,
+    n_train: int = 256,
+    n_val: int = 128,
+    n_test: int = 1024,
+    n_mujoco: int = 256,
+    seed: int = 0,
+    validate_every: int = 10,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Tune every controller of the testbed by gradients on one scenario distribution and compare
+    defaults and tuned gains on held-out scenarios of the kinematic tier (``n_test``) and of the
+    C MuJoCo tier (the first ``n_mujoco`` of them).
+
+    ``parameters``: tuned fields, or ``"all"`` (each controller's own :func:`all_parameters`).
+    Each controller's run goes to ``out/<name>/`` (resumable: gains.json, history.json,
+    checkpoint.pkl, then transfer.json); writes ``out/controllers.json`` and
+    ``out/controllers.png``. Returns the table.
+    """
+    from jaxmobman.controllers import make_controller
+    from jaxmobman.plots import controllers_transfer_figure
+    from jaxmobman.tuning import TuneConfig, tune
+
+    out = Path(out)
+    robot = Robot()
+    generator = GeneratorConfig(horizon=1000, layout="corridor", aggressiveness=1.0) if generator is None else generator
+    key = jax.random.key(seed)
+    train = random_scenarios(key, n_train, generator, robot, start=0)
+    val = random_scenarios(key, n_val, generator, robot, start=n_train)
+    test = random_scenarios(key, n_test, generator, robot, start=n_train + n_val)
+    physical = test[: min(n_mujoco, n_test)]
+    table = {}
+    for name in controllers:
+        problem = Problem(exact=make_controller(name))
+        names = all_parameters(problem, robot) if parameters == "all" else tuple(parameters)
+        config = TuneConfig(
+            method="grad",
+            iterations=iterations,
+            batch_size=batch_size,
+            n_train=n_train,
+            n_val=n_val,
+            horizon=generator.horizon,
+            seed=seed,
+            parameters=names,
+            validate_every=validate_every,
+        )
+        folder = out / name
+        log(f"=== {name}: {len(names)} gains, {iterations} gradient steps -> {folder}")
+        tune(config, folder, problem=problem, train=train, val=val, progress=progress, log=log, resume=True)
+        tuned = Gains.load(folder / "gains.json")
+        entry = {"parameters": list(names)}
+        keys = ("n", "success_rate", "success_ci95", "collision_rate", "tracking_failure_rate", "loss")
+        for tier, scenarios in (("kinematic", test), ("mujoco", physical)):
+            success = {}
+            for label, gains in (("defaults", Gains()), ("tuned", tuned)):
+                summary, success[label] = evaluate_tier(problem, robot, gains, scenarios, tier)
+                entry[f"{tier}_{label}"] = {k: summary[k] for k in keys if k in summary}
+                lo, hi = summary["success_ci95"]
+                log(f"  {tier:<9} {label:<8} success {summary['success_rate']:.4f} [{lo:.4f}, {hi:.4f}]")
+            entry[f"{tier}_paired"] = _paired(success["defaults"], success["tuned"])
+        _write_json(folder / "transfer.json", entry)
+        table[name] = entry
+    result = {
+        "generator": {k: getattr(generator, k) for k in ("horizon", "layout", "aggressiveness", "n_obstacles")},
+        "seed": seed,
+        "iterations": iterations,
+        "n_test": n_test,
+        "n_mujoco": len(physical.q0),
+        "controllers": table,
+    }
+    _write_json(out / "controllers.json", result)
+    controllers_transfer_figure(result, out / "controllers.png")
+    return result
+
+
+def format_controllers(result: dict) -> str:
+    """The table of :func:`tune_controllers` as text."""
+    lines = [
+        f"held-out: {result['n_test']} kinematic scenarios, the first {result['n_mujoco']} on C MuJoCo; "
+        f"success [95 % Wilson interval]"
+    ]
+    lines.append(f"{'controller':<12}{'tier':<11}{'defaults':>28}{'tuned':>28}{'loss defaults -> tuned':>26}")
+    for name, e in result["controllers"].items():
+        for tier in ("kinematic", "mujoco"):
+            d, t, p = e[f"{tier}_defaults"], e[f"{tier}_tuned"], e[f"{tier}_paired"]
+            loss = f"{d['loss']:.4f} -> {t['loss']:.4f}" if "loss" in d else ""
+            lines.append(
+                f"{name:<12}{tier:<11}"
+                f"{d['success_rate']:>10.4f} [{d['success_ci95'][0]:.4f}, {d['success_ci95'][1]:.4f}]"
+                f"{t['success_rate']:>10.4f} [{t['success_ci95'][0]:.4f}, {t['success_ci95'][1]:.4f}]{loss:>26}"
+                f"   only defaults {p['only_defaults']}, only tuned {p['only_tuned']}"
+            )
+    return "\n".join(lines)

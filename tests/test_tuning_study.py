@@ -10,7 +10,7 @@ import pytest
 from scipy import stats
 
 from jaxmobman.metrics import wilson_interval
-from jaxmobman.tuning_study import _reached, format_study, summarize_study, t_interval
+from jaxmobman.tuning_study import _paired, _reached, format_controllers, format_study, summarize_study, t_interval
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -80,3 +80,35 @@ def test_study_runs_end_to_end_and_resumes(tmp_path):
     again = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-2000:]
     assert (tmp_path / "study.json").read_text() == before  # the finished runs are read back, not redone
+
+
+def test_paired_counts_and_the_controllers_table():
+    paired = _paired(np.array([1, 1, 0, 0, 1]), np.array([1, 0, 1, 1, 1]))
+    assert paired == {"only_defaults": 1, "only_tuned": 2, "both": 2}
+    cell = {"n": 5, "success_rate": 0.6, "success_ci95": list(wilson_interval(3, 5))}
+    entry = {
+        f"{tier}_{label}": dict(cell, **({"loss": 1.0} if tier == "kinematic" else {}))
+        for tier in ("kinematic", "mujoco")
+        for label in ("defaults", "tuned")
+    }
+    entry.update(kinematic_paired=paired, mujoco_paired=paired)
+    text = format_controllers({"n_test": 5, "n_mujoco": 5, "controllers": {"qp": entry}})
+    assert "only defaults 1, only tuned 2" in text and "1.0000 -> 1.0000" in text
+
+
+@pytest.mark.slow  # about three minutes: two controllers tuned and evaluated on both tiers at a tiny size
+def test_tune_controllers_runs_end_to_end(tmp_path):
+    args = [sys.executable, str(ROOT / "experiments" / "tune_controllers.py"), "--out", str(tmp_path)]
+    args += ["--controllers", "paper,qp", "--iterations", "2", "--batch-size", "4", "--n-train", "8", "--n-val", "8"]
+    args += ["--n-test", "16", "--n-mujoco", "8", "--horizon", "60", "--validate-every", "1", "--no-progress"]
+    run = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    import json
+
+    result = json.loads((tmp_path / "controllers.json").read_text())
+    for name in ("paper", "qp"):
+        entry = result["controllers"][name]
+        assert entry["kinematic_defaults"]["n"] == 16 and entry["mujoco_tuned"]["n"] == 8
+        assert (tmp_path / name / "gains.json").exists()
+    assert "qp_task_weight" in result["controllers"]["qp"]["parameters"]
+    assert (tmp_path / "controllers.png").exists()

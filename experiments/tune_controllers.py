@@ -1,0 +1,92 @@
+"""Every controller of the testbed tuned by gradients, and its gains carried over to C MuJoCo.
+
+    python experiments/tune_controllers.py --out runs/tune_controllers
+
+A thin wrapper of :func:`jaxmobman.tuning_study.tune_controllers`: on one scenario distribution
+(default: corridors, aggressiveness 1.0, 10 s, where the defaults fail now and then), tunes each
+controller's gains (``--parameters all``: every continuous gain it reads) on a training set by
+gradients through whole rollouts (the QP controllers through their unrolled interior-point
+iterations), keeps the best on a validation set, and evaluates defaults and tuned gains on held-out
+scenarios of the kinematic tier (``--n-test``) and of the C MuJoCo tier (the first ``--n-mujoco``
+of them). Writes ``controllers.json`` (success with 95 % Wilson intervals, the scenarios only one
+of the two gains succeeds in, the surrogate loss), ``controllers.png`` and one folder per
+controller. An interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="runs/tune_controllers")
+    parser.add_argument("--controllers", default="paper,paper-2006,qp,paper-qp")
+    parser.add_argument("--parameters", default="all", help="fields of Gains, comma-separated, or 'all'")
+    parser.add_argument("--iterations", type=int, default=60)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--n-train", type=int, default=256)
+    parser.add_argument("--n-val", type=int, default=128)
+    parser.add_argument("--n-test", type=int, default=1024)
+    parser.add_argument("--n-mujoco", type=int, default=256)
+    parser.add_argument("--horizon", type=int, default=1000)
+    parser.add_argument("--layout", default="corridor")
+    parser.add_argument("--aggressiveness", type=float, default=1.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--validate-every", type=int, default=10)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    for name in ("iterations", "batch_size", "n_train", "n_val", "n_test", "n_mujoco", "horizon", "validate_every"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} = {getattr(args, name)}: expected an integer >= 1")
+    if args.batch_size > args.n_train:
+        parser.error(f"--batch-size = {args.batch_size}: expected <= --n-train = {args.n_train}")
+
+    from jaxmobman.cli import configure_runtime
+
+    configure_runtime()
+    from jaxmobman import tuning
+    from jaxmobman.controllers import CONTROLLERS
+    from jaxmobman.scenario import GeneratorConfig
+    from jaxmobman.tuning_study import format_controllers, tune_controllers
+
+    names = tuple(n.strip() for n in args.controllers.split(",") if n.strip())
+    unknown = [n for n in names if n not in CONTROLLERS]
+    if unknown or not names:
+        parser.error(f"--controllers = {args.controllers!r}: expected names among {CONTROLLERS}")
+    parameters = args.parameters
+    if parameters != "all":
+        try:
+            parameters = tuning.check_parameters(tuple(p.strip() for p in parameters.split(",") if p.strip()))
+        except ValueError as exc:
+            parser.error(f"--parameters: {exc}")
+    try:
+        generator = GeneratorConfig(horizon=args.horizon, layout=args.layout, aggressiveness=args.aggressiveness)
+    except ValueError as exc:
+        parser.error(str(exc))
+    result = tune_controllers(
+        args.out,
+        controllers=names,
+        generator=generator,
+        parameters=parameters,
+        iterations=args.iterations,
+        batch_size=args.batch_size,
+        n_train=args.n_train,
+        n_val=args.n_val,
+        n_test=args.n_test,
+        n_mujoco=args.n_mujoco,
+        seed=args.seed,
+        validate_every=args.validate_every,
+        progress=not args.no_progress,
+    )
+    print(format_controllers(result))
+    print(f"wrote {Path(args.out) / 'controllers.json'} and {Path(args.out) / 'controllers.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
