@@ -216,9 +216,10 @@ def study_curves_figure(runs: list[dict], path: str | Path | None = None):
                 y = [p["test_loss"] / defaults for p in curve]
                 name = None if method in labelled else method
                 labelled.add(method)
-                ax.plot(x, y, "-", color=_METHOD_COLOURS.get(method), alpha=0.8, label=name)
+                ax.plot(x, y, "-", color=_METHOD_COLOURS.get(method), alpha=0.8, label=name, drawstyle="steps-post")
         ax.axhline(1.0, color="k", ls="--", lw=0.8, alpha=0.5)
         ax.set_xscale("symlog", linthresh=100)
+        ax.set_xlim(left=0)
         ax.set_title(f"{label}, gradient {its} iterations", fontsize=9)
         ax.set_xlabel("training scenario rollouts")
         ax.set_ylabel("held-out loss / defaults' (best so far)")

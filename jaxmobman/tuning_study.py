@@ -228,7 +228,12 @@ def format_study(study: dict) -> str:
         parts = []
         for s in row["grad_vs_cmaes"]:
             f = s["fraction_of_cmaes_rollouts"]
-            parts.append(f"seed {s['seed']}: " + ("not reached" if f is None else f"{f:.3f}"))
+            if f is None:
+                parts.append(f"seed {s['seed']}: not reached")
+            elif s["grad_rollouts_to_reach_cmaes"] == 0:
+                parts.append(f"seed {s['seed']}: 0 (CMA-ES no better than the defaults)")
+            else:
+                parts.append(f"seed {s['seed']}: {f:.3f}")
         d = row["grad_minus_cmaes_test_loss"]
         lines.append(
             f"{'':<16}grad - CMA-ES held-out loss, paired by seed: {d['mean']:+.4f} "

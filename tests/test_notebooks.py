@@ -37,6 +37,10 @@ SMALL = {
         "JAXMOBMAN_NB_N_VAL": "8",
         "JAXMOBMAN_NB_N_TEST": "16",
         "JAXMOBMAN_NB_HORIZON": "100",
+        "JAXMOBMAN_NB_SEEDS": "0",
+        "JAXMOBMAN_NB_BUDGETS": "2",
+        "JAXMOBMAN_NB_CONTROLLERS": "paper,qp",
+        "JAXMOBMAN_NB_N_MUJOCO": "4",
     },
 }
 
@@ -59,9 +63,14 @@ def test_notebook_runs_at_small_size(tmp_path, monkeypatch, name):
         monkeypatch.setenv(key, value)
     monkeypatch.setenv("JAXMOBMAN_NB_OUT", str(tmp_path))
     monkeypatch.setenv("JAXMOBMAN_NB_TUNE_DIR", str(tmp_path))
+    monkeypatch.setenv("JAXMOBMAN_NB_STUDY_DIR", str(tmp_path / "study"))
+    monkeypatch.setenv("JAXMOBMAN_NB_CONTROLLERS_DIR", str(tmp_path / "controllers"))
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
-    client = NotebookClient(nb, timeout=240, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}})
+    timeout = 900 if name == "gain_tuning.ipynb" else 240  # its study cell compiles every method twice
+    client = NotebookClient(
+        nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}
+    )
     client.execute()
     images = sum(1 for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {}))
     assert images >= 2, f"{name}: expected figures, got {images}"
