@@ -22,6 +22,7 @@ The aggregate, per parameter set, budget and method (``study.json``):
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -81,6 +82,24 @@ def held_out_curve(history: dict, problem: Problem, robot: Robot, test) -> list[
             }
         )
     return curve
+
+
+def _curves(folder: Path, histories: dict, problem: Problem, robot: Robot, test) -> dict:
+    """Every method's :func:`held_out_curve`, read back from ``folder/held_out_curves.json`` for
+    the methods whose history has not changed since it was written."""
+    path = folder / "held_out_curves.json"
+    saved = json.loads(path.read_text()) if path.exists() else {}
+    curves = {}
+    for method, history in histories.items():
+        stamp = [r["rollouts"] for r in history["records"]]
+        old = saved.get(method)
+        if isinstance(old, dict) and old.get("stamp") == stamp:
+            curves[method] = old["curve"]
+        else:
+            curves[method] = held_out_curve(history, problem, robot, test)
+        saved[method] = {"stamp": stamp, "curve": curves[method]}
+    _write_json(path, {m: saved[m] for m in histories})
+    return curves
 
 
 def _reached(curve: list[dict], target: float) -> int | None:
@@ -145,8 +164,7 @@ def run_study(
                 test = random_scenarios(
                     jax.random.key(seed), n_test, GeneratorConfig(horizon=horizon), robot, start=n_train + n_val
                 )
-                curves = {m: held_out_curve(h, problem, robot, test) for m, h in result["histories"].items()}
-                _write_json(folder / "held_out_curves.json", curves)
+                curves = _curves(folder, result["histories"], problem, robot, test)
                 runs.append({"set": label, "iterations": its, "seed": seed, "result": result, "curves": curves})
     study = summarize_study(runs, parameter_sets, n_test)
     study.update(

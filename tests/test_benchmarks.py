@@ -48,22 +48,22 @@ def installed(tmp_path_factory):
     return site
 
 
-def test_a_normal_install_runs_a_sweep_and_ships_its_files(installed, tmp_path):
+def _run_installed(installed, cwd, args):
+    """``jaxmobman *args`` from the installed copy (asserting it is that copy, not this tree)."""
     import os
     import subprocess
 
     env = {**os.environ, "PYTHONPATH": str(installed)}
     code = "import jaxmobman, sys; print(jaxmobman.__file__); sys.exit(jaxmobman.cli.main(sys.argv[1:]))"
-    args = ["sweep", "--n", "4", "--horizon", "20", "--out", str(tmp_path / "sweep"), "--no-progress"]
     run = subprocess.run(
-        [sys.executable, "-c", "import jaxmobman.cli; " + code, *args],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
+        [sys.executable, "-c", "import jaxmobman.cli; " + code, *args], cwd=cwd, env=env, capture_output=True, text=True
     )
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.splitlines()[0].startswith(str(installed))  # the installed copy, not this tree
+
+
+def test_a_normal_install_runs_a_sweep_and_ships_its_files(installed, tmp_path):
+    _run_installed(installed, tmp_path, ["sweep", "--n", "4", "--horizon", "20", "--out", str(tmp_path / "sweep")])
     assert json.loads((tmp_path / "sweep" / "summary.json").read_text())["n"] == 4
     shipped = {p.name for p in (installed / "jaxmobman" / "teleop" / "static").iterdir()}
     assert shipped == {p.name for p in (ROOT / "jaxmobman" / "teleop" / "static").iterdir()}  # the live page
@@ -71,21 +71,8 @@ def test_a_normal_install_runs_a_sweep_and_ships_its_files(installed, tmp_path):
 
 @pytest.mark.slow  # about 75 s: the bench compiles the sweep program of every controller
 def test_bench_runs_from_a_normal_install_and_writes_a_record_with_its_ratios(installed, tmp_path):
-    import os
-    import subprocess
-
     out = tmp_path / "bench.json"
-    env = {**os.environ, "PYTHONPATH": str(installed)}
-    code = "import jaxmobman, sys; print(jaxmobman.__file__); sys.exit(jaxmobman.cli.main(sys.argv[1:]))"
-    run = subprocess.run(
-        [sys.executable, "-c", "import jaxmobman.cli; " + code, "bench", "--quick", "--out", str(out)],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-    )
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert run.stdout.splitlines()[0].startswith(str(installed))  # the installed copy, not this tree
+    _run_installed(installed, tmp_path, ["bench", "--quick", "--out", str(out)])
     record = json.loads(out.read_text())
     for key in (
         "env_steps_per_s",
