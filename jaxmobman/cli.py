@@ -153,8 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--chunk-size",
         type=_positive_int("--chunk-size"),
-        default=256,
-        help="scenarios per compiled batch (default 256; memory grows with it)",
+        default=None,
+        help="scenarios per compiled batch (default 256 on CPU, 8192 per device on a GPU; memory grows with it)",
     )
     sw.add_argument("--obstacles", type=int, default=12, help="obstacle slots per random field (default 12)")
     sw.add_argument(
@@ -502,8 +502,11 @@ def _sweep(parser, args) -> int:
     if args.save_scenarios:
         _check_writable(parser, str(Path(args.save_scenarios).parent))
 
+    from jaxmobman.closed_loop import default_chunk_size
     from jaxmobman.sweep import SweepConfig, format_summary, run_sweep
 
+    if args.chunk_size is None:
+        args.chunk_size = default_chunk_size()
     config = SweepConfig(
         n=n,
         seed=args.seed,

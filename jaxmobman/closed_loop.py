@@ -165,6 +165,22 @@ def scenario_sharding() -> NamedSharding | None:
     return NamedSharding(mesh, PartitionSpec("scenario"))
 
 
+#: Scenarios per chunk when none is given, by JAX backend: on CPU a chunk a few hundred scenarios
+#: wide keeps each kernel's working set in cache; an accelerator needs thousands of scenarios per
+#: device to be kept busy (the chunk is split over the devices, and results do not depend on it).
+DEFAULT_CHUNK = {"cpu": 256}
+#: Scenarios per device of a chunk on an accelerator (GPU, TPU).
+ACCELERATOR_CHUNK_PER_DEVICE = 8192
+
+
+def default_chunk_size() -> int:
+    """The chunk size a sweep uses when none is given (:data:`DEFAULT_CHUNK`)."""
+    backend = jax.default_backend()
+    if backend in DEFAULT_CHUNK:
+        return DEFAULT_CHUNK[backend]
+    return ACCELERATOR_CHUNK_PER_DEVICE * jax.local_device_count()
+
+
 def iter_chunks(n: int, chunk_size: int) -> Iterator[tuple[int, int]]:
     """``(start, stop)`` of each chunk of ``range(n)``."""
     for start in range(0, n, chunk_size):
