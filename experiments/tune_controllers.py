@@ -11,6 +11,10 @@ scenarios of the kinematic tier (``--n-test``) and of the C MuJoCo tier (the fir
 of them). Writes ``controllers.json`` (success with 95 % Wilson intervals, the scenarios only one
 of the two gains succeeds in, the surrogate loss), ``controllers.png`` and one folder per
 controller. An interrupted run resumes where it stopped.
+
+With ``--pareto``, instead: each controller tuned once per weighting of the loss's speed term
+(``--speed-weights``), and every tuned set and the defaults placed by held-out unsafe rate,
+5th-percentile clearance and speed ratio (``pareto.json``, ``pareto.png``).
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--validate-every", type=int, default=10)
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--pareto", action="store_true", help="safety against speed over --speed-weights")
+    parser.add_argument("--speed-weights", default="0.25,1,4", help="w_speed of the loss, one tuning each")
     args = parser.parse_args(argv)
     for name in ("iterations", "batch_size", "n_train", "n_val", "n_test", "n_mujoco", "horizon", "validate_every"):
         if getattr(args, name) < 1:
@@ -52,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     from jaxmobman import tuning
     from jaxmobman.controllers import CONTROLLERS
     from jaxmobman.scenario import GeneratorConfig
-    from jaxmobman.tuning_study import format_controllers, tune_controllers
+    from jaxmobman.tuning_study import format_controllers, format_pareto, pareto_fronts, tune_controllers
 
     names = tuple(n.strip() for n in args.controllers.split(",") if n.strip())
     unknown = [n for n in names if n not in CONTROLLERS]
@@ -68,8 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         generator = GeneratorConfig(horizon=args.horizon, layout=args.layout, aggressiveness=args.aggressiveness)
     except ValueError as exc:
         parser.error(str(exc))
-    result = tune_controllers(
-        args.out,
+    common = dict(
         controllers=names,
         generator=generator,
         parameters=parameters,
@@ -78,11 +83,22 @@ def main(argv: list[str] | None = None) -> int:
         n_train=args.n_train,
         n_val=args.n_val,
         n_test=args.n_test,
-        n_mujoco=args.n_mujoco,
         seed=args.seed,
         validate_every=args.validate_every,
         progress=not args.no_progress,
     )
+    if args.pareto:
+        try:
+            weights = tuple(float(w) for w in args.speed_weights.split(",") if w.strip())
+        except ValueError:
+            parser.error(f"--speed-weights = {args.speed_weights!r}: expected comma-separated numbers")
+        if not weights or any(not w >= 0 for w in weights):
+            parser.error(f"--speed-weights = {args.speed_weights!r}: expected numbers >= 0")
+        result = pareto_fronts(args.out, speed_weights=weights, **common)
+        print(format_pareto(result))
+        print(f"wrote {Path(args.out) / 'pareto.json'} and {Path(args.out) / 'pareto.png'}")
+        return 0
+    result = tune_controllers(args.out, n_mujoco=args.n_mujoco, **common)
     print(format_controllers(result))
     print(f"wrote {Path(args.out) / 'controllers.json'} and {Path(args.out) / 'controllers.png'}")
     return 0

@@ -254,6 +254,40 @@ def controllers_transfer_figure(result: dict, path: str | Path | None = None):
     return _finish(fig, path)
 
 
+def pareto_figure(result: dict, path: str | Path | None = None):
+    """Safety against speed (:func:`jaxmobman.tuning_study.pareto_fronts`): each controller's
+    tuned gains for every weighting of the loss's speed term, and its defaults (open marker), by
+    held-out speed ratio and unsafe rate (95 % Wilson interval), and by 5th-percentile clearance."""
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (name, rows) in enumerate(result["points"].items()):
+        colour = colours[i % len(colours)]
+        tuned = sorted((r for r in rows if r["label"] != "defaults"), key=lambda r: r["speed_ratio"])
+        defaults = next(r for r in rows if r["label"] == "defaults")
+        x = [r["speed_ratio"] for r in tuned]
+        y = [r["unsafe_rate"] for r in tuned]
+        err = [
+            [r["unsafe_rate"] - r["unsafe_ci95"][0] for r in tuned],
+            [r["unsafe_ci95"][1] - r["unsafe_rate"] for r in tuned],
+        ]
+        ax1.errorbar(x, y, yerr=err, fmt="o-", color=colour, capsize=3, label=name)
+        ax1.plot([defaults["speed_ratio"]], [defaults["unsafe_rate"]], "o", mfc="none", color=colour, ms=9)
+        ax2.plot(x, [r["min_clearance_p05"] for r in tuned], "o-", color=colour, label=name)
+        ax2.plot([defaults["speed_ratio"]], [defaults["min_clearance_p05"]], "o", mfc="none", color=colour, ms=9)
+        for r in tuned:
+            ax2.annotate(f"{r['w_speed']:g}", (r["speed_ratio"], r["min_clearance_p05"]), fontsize=7, alpha=0.7)
+    ax1.set_xlabel("held-out speed ratio (filtered / operator)")
+    ax1.set_ylabel("unsafe rate: collision or joint limit (95 %)")
+    ax2.set_xlabel("held-out speed ratio (filtered / operator)")
+    ax2.set_ylabel("5th-percentile clearance [m]")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    ax1.set_title(f"{result['n_test']} held-out scenarios; open: defaults; labels: w_speed", fontsize=9)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
 def factorial_rates_figure(
     rows: list[dict],
     x: str,

@@ -26,6 +26,7 @@ import json
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -266,9 +267,9 @@ def format_study(study: dict) -> str:
 # --------------------------------------------------------------------------------------------------
 
 
-def evaluate_tier(problem: Problem, robot: Robot, gains: Gains, scenarios, tier: str) -> tuple[dict, np.ndarray]:
-    """``(summary, success)``: the exact metrics summary of ``gains`` on ``scenarios`` with
-    ``problem``'s controller on a tier, and each scenario's success (N,). ``"kinematic"`` also
+def evaluate_tier(problem: Problem, robot: Robot, gains: Gains, scenarios, tier: str) -> tuple[dict, Any]:
+    """``(summary, metrics)``: the exact metrics summary of ``gains`` on ``scenarios`` with
+    ``problem``'s controller on a tier, and each scenario's metrics (NumPy). ``"kinematic"`` also
     gives the surrogate loss; ``"mujoco"`` runs on one JAX device, as the sweep runs it."""
     from jaxmobman.closed_loop import map_chunks
     from jaxmobman.controllers import constraint_names
@@ -286,13 +287,40 @@ def evaluate_tier(problem: Problem, robot: Robot, gains: Gains, scenarios, tier:
         fn = metrics_function(make_plant(tier, robot), problem.exact_controller, robot, gains, scenarios.dt)
         metrics = map_chunks(fn, scenarios, 256, devices=jax.local_devices()[:1])
         summary = summarize(metrics, names)
-    return summary, np.asarray(metrics.success, bool)
+    return summary, metrics
 
 
 def _paired(a: np.ndarray, b: np.ndarray) -> dict:
     """How many scenarios each of two runs alone succeeds in (``a`` the defaults, ``b`` tuned)."""
     a, b = np.asarray(a, bool), np.asarray(b, bool)
     return {"only_defaults": int(np.sum(a & ~b)), "only_tuned": int(np.sum(~a & b)), "both": int(np.sum(a & b))}
+
+
+#: The scenario distribution the controllers are tuned on: corridors, full aggressiveness, 10 s
+#: (the defaults fail now and then there; on the default distribution almost never).
+HARD = GeneratorConfig(horizon=1000, layout="corridor", aggressiveness=1.0)
+
+
+def _sets(generator: GeneratorConfig, robot: Robot, seed: int, n_train: int, n_val: int, n_test: int):
+    """Training, validation and held-out sets: consecutive index ranges of the seed's stream."""
+    key = jax.random.key(seed)
+    train = random_scenarios(key, n_train, generator, robot, start=0)
+    val = random_scenarios(key, n_val, generator, robot, start=n_train)
+    test = random_scenarios(key, n_test, generator, robot, start=n_train + n_val)
+    return train, val, test
+
+
+def _tune_one(folder, problem, robot, parameters, train, val, progress, log, **config) -> tuple[tuple, Gains]:
+    """One resumable gradient tuning run into ``folder``: ``(tuned fields, best gains)``."""
+    from jaxmobman.tuning import TuneConfig, tune
+
+    names = all_parameters(problem, robot) if parameters == "all" else tuple(parameters)
+    config = TuneConfig(
+        method="grad", n_train=train.batch_size, n_val=val.batch_size, horizon=train.horizon, parameters=names, **config
+    )
+    log(f"=== {len(names)} gains, {config.iterations} gradient steps -> {folder}")
+    tune(config, folder, problem=problem, train=train, val=val, progress=progress, log=log, resume=True)
+    return names, Gains.load(Path(folder) / "gains.json")
 
 
 def tune_controllers(
@@ -322,46 +350,29 @@ def tune_controllers(
     """
     from jaxmobman.controllers import make_controller
     from jaxmobman.plots import controllers_transfer_figure
-    from jaxmobman.tuning import TuneConfig, tune
 
     out = Path(out)
     robot = Robot()
-    generator = GeneratorConfig(horizon=1000, layout="corridor", aggressiveness=1.0) if generator is None else generator
-    key = jax.random.key(seed)
-    train = random_scenarios(key, n_train, generator, robot, start=0)
-    val = random_scenarios(key, n_val, generator, robot, start=n_train)
-    test = random_scenarios(key, n_test, generator, robot, start=n_train + n_val)
+    generator = HARD if generator is None else generator
+    train, val, test = _sets(generator, robot, seed, n_train, n_val, n_test)
     physical = test[: min(n_mujoco, n_test)]
     table = {}
     for name in controllers:
         problem = Problem(exact=make_controller(name))
-        names = all_parameters(problem, robot) if parameters == "all" else tuple(parameters)
-        config = TuneConfig(
-            method="grad",
-            iterations=iterations,
-            batch_size=batch_size,
-            n_train=n_train,
-            n_val=n_val,
-            horizon=generator.horizon,
-            seed=seed,
-            parameters=names,
-            validate_every=validate_every,
-        )
-        folder = out / name
-        log(f"=== {name}: {len(names)} gains, {iterations} gradient steps -> {folder}")
-        tune(config, folder, problem=problem, train=train, val=val, progress=progress, log=log, resume=True)
-        tuned = Gains.load(folder / "gains.json")
+        run = dict(iterations=iterations, batch_size=batch_size, seed=seed, validate_every=validate_every)
+        names, tuned = _tune_one(out / name, problem, robot, parameters, train, val, progress, log, **run)
         entry = {"parameters": list(names)}
         keys = ("n", "success_rate", "success_ci95", "collision_rate", "tracking_failure_rate", "loss")
         for tier, scenarios in (("kinematic", test), ("mujoco", physical)):
             success = {}
             for label, gains in (("defaults", Gains()), ("tuned", tuned)):
-                summary, success[label] = evaluate_tier(problem, robot, gains, scenarios, tier)
+                summary, metrics = evaluate_tier(problem, robot, gains, scenarios, tier)
+                success[label] = np.asarray(metrics.success, bool)
                 entry[f"{tier}_{label}"] = {k: summary[k] for k in keys if k in summary}
                 lo, hi = summary["success_ci95"]
                 log(f"  {tier:<9} {label:<8} success {summary['success_rate']:.4f} [{lo:.4f}, {hi:.4f}]")
             entry[f"{tier}_paired"] = _paired(success["defaults"], success["tuned"])
-        _write_json(folder / "transfer.json", entry)
+        _write_json(out / name / "transfer.json", entry)
         table[name] = entry
     result = {
         "generator": {k: getattr(generator, k) for k in ("horizon", "layout", "aggressiveness", "n_obstacles")},
@@ -392,5 +403,95 @@ def format_controllers(result: dict) -> str:
                 f"{d['success_rate']:>10.4f} [{d['success_ci95'][0]:.4f}, {d['success_ci95'][1]:.4f}]"
                 f"{t['success_rate']:>10.4f} [{t['success_ci95'][0]:.4f}, {t['success_ci95'][1]:.4f}]{loss:>26}"
                 f"   only defaults {p['only_defaults']}, only tuned {p['only_tuned']}"
+            )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# Safety against speed: Pareto fronts from several weightings of the loss
+# --------------------------------------------------------------------------------------------------
+
+#: The weightings of the front: ``LossConfig.w_speed`` (how much slowing the operator costs
+#: against the safety and tracking terms).
+SPEED_WEIGHTS = (0.25, 1.0, 4.0)
+
+
+def pareto_fronts(
+    out: str | Path,
+    controllers: tuple[str, ...] = ("paper", "paper-2006", "qp", "paper-qp"),
+    speed_weights: tuple[float, ...] = SPEED_WEIGHTS,
+    generator: GeneratorConfig | None = None,
+    parameters: str | tuple[str, ...] = "all",
+    iterations: int = 40,
+    batch_size: int = 32,
+    n_train: int = 256,
+    n_val: int = 128,
+    n_test: int = 1024,
+    seed: int = 0,
+    validate_every: int = 10,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Tune every controller once per weighting of the speed term of the loss and place each tuned
+    set of gains (and the defaults) by its held-out unsafe rate (a collision or a joint-limit
+    violation, with its Wilson interval), its 5th-percentile clearance and its speed ratio.
+
+    Runs go to ``out/<controller>/w_speed=<w>/`` (resumable); writes ``out/pareto.json`` and
+    ``out/pareto.png``. Returns the points.
+    """
+    import dataclasses
+
+    from jaxmobman.controllers import make_controller
+    from jaxmobman.plots import pareto_figure
+    from jaxmobman.tuning import LossConfig
+
+    out = Path(out)
+    robot = Robot()
+    generator = HARD if generator is None else generator
+    train, val, test = _sets(generator, robot, seed, n_train, n_val, n_test)
+    points: dict = {}
+    for name in controllers:
+        base_problem = Problem(exact=make_controller(name))
+        rows = [dict(_point(*evaluate_tier(base_problem, robot, Gains(), test, "kinematic")), label="defaults")]
+        for w in speed_weights:
+            problem = dataclasses.replace(base_problem, loss=LossConfig(w_speed=w))
+            run = dict(iterations=iterations, batch_size=batch_size, seed=seed, validate_every=validate_every)
+            folder = out / name / f"w_speed={w:g}"
+            _, tuned = _tune_one(folder, problem, robot, parameters, train, val, progress, log, **run)
+            point = _point(*evaluate_tier(problem, robot, tuned, test, "kinematic"))
+            rows.append(dict(point, label=folder.name, w_speed=w))
+        points[name] = rows
+    result = {"n_test": n_test, "speed_weights": list(speed_weights), "iterations": iterations, "points": points}
+    _write_json(out / "pareto.json", result)
+    pareto_figure(result, out / "pareto.png")
+    return result
+
+
+def _point(summary: dict, metrics) -> dict:
+    unsafe_each = np.asarray(metrics.collision, bool) | np.asarray(metrics.joint_limit_violation, bool)
+    n, unsafe = int(unsafe_each.size), int(np.sum(unsafe_each))
+    return {
+        "unsafe_rate": unsafe / n,
+        "unsafe_ci95": list(wilson_interval(unsafe, n)),
+        "collision_rate": summary["collision_rate"],
+        "joint_limit_violation_rate": summary["joint_limit_violation_rate"],
+        "min_clearance_p05": summary["min_clearance_p05"],
+        "speed_ratio": summary["speed_ratio_mean"],
+        "success_rate": summary["success_rate"],
+    }
+
+
+def format_pareto(result: dict) -> str:
+    """The points of :func:`pareto_fronts` as text."""
+    lines = [f"{result['n_test']} held-out scenarios; unsafe: a collision or a joint-limit violation [95 %]"]
+    lines.append(
+        f"{'controller':<12}{'gains':<15}{'speed ratio':>12}{'unsafe rate':>28}{'clearance p05':>15}{'success':>9}"
+    )
+    for name, rows in result["points"].items():
+        for r in rows:
+            lo, hi = r["unsafe_ci95"]
+            lines.append(
+                f"{name:<12}{r['label']:<15}{r['speed_ratio']:>12.4f}{r['unsafe_rate']:>10.4f} [{lo:.4f}, {hi:.4f}]"
+                f"{r['min_clearance_p05']:>15.3f}{r['success_rate']:>9.4f}"
             )
     return "\n".join(lines)

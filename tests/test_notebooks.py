@@ -41,6 +41,7 @@ SMALL = {
         "JAXMOBMAN_NB_BUDGETS": "2",
         "JAXMOBMAN_NB_CONTROLLERS": "paper,qp",
         "JAXMOBMAN_NB_N_MUJOCO": "4",
+        "JAXMOBMAN_NB_SPEED_WEIGHTS": "0.25,4",
     },
 }
 
@@ -65,6 +66,7 @@ def test_notebook_runs_at_small_size(tmp_path, monkeypatch, name):
     monkeypatch.setenv("JAXMOBMAN_NB_TUNE_DIR", str(tmp_path))
     monkeypatch.setenv("JAXMOBMAN_NB_STUDY_DIR", str(tmp_path / "study"))
     monkeypatch.setenv("JAXMOBMAN_NB_CONTROLLERS_DIR", str(tmp_path / "controllers"))
+    monkeypatch.setenv("JAXMOBMAN_NB_PARETO_DIR", str(tmp_path / "pareto"))
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     timeout = 900 if name == "gain_tuning.ipynb" else 240  # its study cell compiles every method twice

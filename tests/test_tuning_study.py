@@ -10,7 +10,15 @@ import pytest
 from scipy import stats
 
 from jaxmobman.metrics import wilson_interval
-from jaxmobman.tuning_study import _paired, _reached, format_controllers, format_study, summarize_study, t_interval
+from jaxmobman.tuning_study import (
+    _paired,
+    _reached,
+    format_controllers,
+    format_pareto,
+    format_study,
+    summarize_study,
+    t_interval,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -112,3 +120,29 @@ def test_tune_controllers_runs_end_to_end(tmp_path):
         assert (tmp_path / name / "gains.json").exists()
     assert "qp_task_weight" in result["controllers"]["qp"]["parameters"]
     assert (tmp_path / "controllers.png").exists()
+
+
+def test_pareto_table_lists_every_point():
+    point = {"unsafe_rate": 0.01, "unsafe_ci95": [0.005, 0.02], "min_clearance_p05": 0.3, "success_rate": 0.98}
+    rows = [
+        dict(point, label="defaults", speed_ratio=0.7),
+        dict(point, label="w_speed=4", speed_ratio=0.8, w_speed=4.0),
+    ]
+    text = format_pareto({"n_test": 100, "points": {"paper": rows}})
+    assert "w_speed=4" in text and "0.8000" in text and "[0.0050, 0.0200]" in text
+
+
+@pytest.mark.slow  # about a minute: one controller tuned for two weightings at a tiny size
+def test_pareto_fronts_run_end_to_end(tmp_path):
+    import json
+
+    args = [sys.executable, str(ROOT / "experiments" / "tune_controllers.py"), "--pareto", "--out", str(tmp_path)]
+    args += ["--controllers", "paper", "--speed-weights", "0.25,4", "--iterations", "2", "--batch-size", "4"]
+    args += ["--n-train", "8", "--n-val", "8", "--n-test", "16", "--horizon", "60", "--validate-every", "1"]
+    run = subprocess.run([*args, "--no-progress"], capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    result = json.loads((tmp_path / "pareto.json").read_text())
+    assert [r["label"] for r in result["points"]["paper"]] == ["defaults", "w_speed=0.25", "w_speed=4"]
+    assert (tmp_path / "pareto.png").exists()
+    bad = subprocess.run([*args, "--speed-weights", "x"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--speed-weights" in bad.stderr
