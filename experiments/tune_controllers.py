@@ -43,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--validate-every", type=int, default=10)
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--w-tolerance", type=float, default=0.0, help="weight of the loss's 5 cm tracking-tolerance hinge (default 0)"
+    )
     parser.add_argument("--pareto", action="store_true", help="safety against speed over --speed-weights")
     parser.add_argument("--speed-weights", default="0.25,1,4", help="w_speed of the loss, one tuning each")
     args = parser.parse_args(argv)
@@ -74,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
         generator = GeneratorConfig(horizon=args.horizon, layout=args.layout, aggressiveness=args.aggressiveness)
     except ValueError as exc:
         parser.error(str(exc))
+    try:
+        loss = tuning.LossConfig(w_tolerance=args.w_tolerance)
+    except ValueError as exc:
+        parser.error(str(exc).replace("LossConfig.w_tolerance", "--w-tolerance"))
     common = dict(
         controllers=names,
         generator=generator,
@@ -86,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         validate_every=args.validate_every,
         progress=not args.no_progress,
+        loss=loss,
     )
     if args.pareto:
         try:

@@ -21,10 +21,11 @@ variable theta chosen so that every value of theta is a valid set of gains:
 .. math::
    L = w_e \overline{\|e\|^2}/e_0^2 + w_c\,\overline{h(c_m - c)^2}/c_m^2
        + w_j\,\overline{h(j_m - m_j)^2}/j_m^2 + w_u\,\overline{h(r - r_m)^2}/(1 - r_m)^2
-       + w_s\,(1 - \text{speed ratio})
+       + w_s\,(1 - \text{speed ratio}) + w_t\,\overline{h(\|e\| - e_m)^2}/(e_{tol} - e_m)^2
 
 with :math:`h(x) = T \log(1 + e^{x/T})` a smooth hinge of temperature T (:class:`LossConfig`),
-e the tracking error against the filtered set-point, c the platform clearance, m_j the joint
+e the tracking error against the filtered set-point (the last term, off by default, relaxes the
+5 cm tracking tolerance of the success test), c the platform clearance, m_j the joint
 margins, r the largest |u_i|/u_max,i asked of the actuators before the last guard, the overlines
 means over the trajectory. The hinges are the relaxation of the pass/fail tests of the exact
 metrics (collision, joint-limit violation, actuator limit): they carry a gradient before a
@@ -66,7 +67,7 @@ from jaxmobman.closed_loop import Trajectory, _rollout, map_chunks
 from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.controllers.paper import PaperController
-from jaxmobman.metrics import scenario_metrics, summarize
+from jaxmobman.metrics import TRACKING_TOLERANCE, scenario_metrics, summarize
 from jaxmobman.plants import KinematicPlant
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
@@ -101,7 +102,7 @@ SMOOTHING = 0.1
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-    """Weights, scales and temperatures of the surrogate loss (see the module docstring).
+    r"""Weights, scales and temperatures of the surrogate loss (see the module docstring).
 
     Attributes:
       tracking_scale: [m] e_0, the tracking error that costs 1.
@@ -114,7 +115,12 @@ class LossConfig:
         2000 steps: the straight-through gradient is fed back through the closed loop and
         explodes (99th percentile of max |dL/dtheta| 1.5e16 at 0.2, 9e11 at 0.05, against 44
         for the exact gradient), so it is off by default.
+      tracking_margin: [m] e_m, tracking error above which the tolerance hinge counts (below the
+        5 cm of :data:`~jaxmobman.metrics.TRACKING_TOLERANCE` that fails a scenario).
       w_tracking, w_clearance, w_joint, w_actuator, w_speed: the weights.
+      w_tolerance: weight of the tolerance hinge :math:`\overline{h(e - e_m)^2}/(e_{tol} - e_m)^2`,
+        the relaxation of the tracking-failure test (the mean squared error alone lets rare
+        excursions past 5 cm through); 0 (off) by default, the loss the measured studies used.
     """
 
     tracking_scale: float = 0.01
@@ -128,6 +134,8 @@ class LossConfig:
     w_joint: float = 5.0
     w_actuator: float = 1.0
     w_speed: float = 1.0
+    tracking_margin: float = 0.03
+    w_tolerance: float = 0.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -139,6 +147,10 @@ class LossConfig:
         for name in ("tracking_scale", "clearance_margin", "joint_margin", "hinge_temperature"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LossConfig.{name} = {getattr(self, name)!r}: expected > 0")
+        if not 0 < self.tracking_margin < TRACKING_TOLERANCE:
+            raise ValueError(
+                f"LossConfig.tracking_margin = {self.tracking_margin!r}: expected in (0, {TRACKING_TOLERANCE}) [m]"
+            )
         if not 0 < self.actuator_margin < 1:
             raise ValueError(f"LossConfig.actuator_margin = {self.actuator_margin!r}: expected in (0, 1)")
 
@@ -164,8 +176,11 @@ def scenario_loss(traj: Trajectory, config: LossConfig, robot: Robot) -> jax.Arr
     raw = ordered_sum(safe_norm(traj.xi_dot_raw))
     filt = ordered_sum(safe_norm(traj.xi_dot_f))  # finite gradient at rest
     slowed = jnp.where(raw > 0, 1.0 - filt / jnp.where(raw > 0, raw, 1.0), 0.0)
+    room_e = TRACKING_TOLERANCE - config.tracking_margin
+    tolerance = ordered_mean(_hinge(jnp.sqrt(err2 + 1e-12) - config.tracking_margin, room_e, t))
     return (
         config.w_tracking * tracking
+        + config.w_tolerance * tolerance
         + config.w_clearance * clearance
         + config.w_joint * joint
         + config.w_actuator * actuator

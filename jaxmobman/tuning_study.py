@@ -22,6 +22,7 @@ The aggregate, per parameter set, budget and method (``study.json``):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable
@@ -37,6 +38,7 @@ from jaxmobman.robot import Robot
 from jaxmobman.scenario import GeneratorConfig, random_scenarios
 from jaxmobman.tuning import (
     DEFAULT_PARAMETERS,
+    LossConfig,
     Problem,
     _write_json,
     all_parameters,
@@ -338,6 +340,7 @@ def tune_controllers(
     validate_every: int = 10,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    loss: LossConfig | None = None,
 ) -> dict:
     """Tune every controller of the testbed by gradients on one scenario distribution and compare
     defaults and tuned gains on held-out scenarios of the kinematic tier (``n_test``) and of the
@@ -358,7 +361,7 @@ def tune_controllers(
     physical = test[: min(n_mujoco, n_test)]
     table = {}
     for name in controllers:
-        problem = Problem(exact=make_controller(name))
+        problem = Problem(exact=make_controller(name), loss=LossConfig() if loss is None else loss)
         run = dict(iterations=iterations, batch_size=batch_size, seed=seed, validate_every=validate_every)
         names, tuned = _tune_one(out / name, problem, robot, parameters, train, val, progress, log, **run)
         entry = {"parameters": list(names)}
@@ -380,6 +383,7 @@ def tune_controllers(
         "iterations": iterations,
         "n_test": n_test,
         "n_mujoco": len(physical.q0),
+        "loss": dataclasses.asdict(LossConfig() if loss is None else loss),
         "controllers": table,
     }
     _write_json(out / "controllers.json", result)
@@ -431,6 +435,7 @@ def pareto_fronts(
     validate_every: int = 10,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    loss: LossConfig | None = None,
 ) -> dict:
     """Tune every controller once per weighting of the speed term of the loss and place each tuned
     set of gains (and the defaults) by its held-out unsafe rate (a collision or a joint-limit
@@ -439,11 +444,8 @@ def pareto_fronts(
     Runs go to ``out/<controller>/w_speed=<w>/`` (resumable); writes ``out/pareto.json`` and
     ``out/pareto.png``. Returns the points.
     """
-    import dataclasses
-
     from jaxmobman.controllers import make_controller
     from jaxmobman.plots import pareto_figure
-    from jaxmobman.tuning import LossConfig
 
     out = Path(out)
     robot = Robot()
@@ -454,7 +456,7 @@ def pareto_fronts(
         base_problem = Problem(exact=make_controller(name))
         rows = [dict(_point(*evaluate_tier(base_problem, robot, Gains(), test, "kinematic")), label="defaults")]
         for w in speed_weights:
-            problem = dataclasses.replace(base_problem, loss=LossConfig(w_speed=w))
+            problem = dataclasses.replace(base_problem, loss=dataclasses.replace(loss or LossConfig(), w_speed=w))
             run = dict(iterations=iterations, batch_size=batch_size, seed=seed, validate_every=validate_every)
             folder = out / name / f"w_speed={w:g}"
             _, tuned = _tune_one(folder, problem, robot, parameters, train, val, progress, log, **run)

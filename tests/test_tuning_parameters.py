@@ -69,3 +69,18 @@ def test_all_parameters_are_the_gains_each_controller_reads():
 def test_unknown_parameters_are_refused_with_the_allowed_names():
     with pytest.raises(ValueError, match="fields of Gains"):
         tu.TuneConfig(parameters=("W", "gain_of_nothing"))
+
+
+def test_the_tolerance_hinge_is_the_relaxed_tracking_test(key):
+    robot = jm.Robot()
+    batch = jm.random_scenarios(key, 2, jm.GeneratorConfig(horizon=100, aggressiveness=1.0))
+    traj = jm.batch_rollout(jm.KinematicPlant(), jm.PaperController(), robot, jm.Gains(), batch)
+    one = type(traj)(*(x[0] for x in traj))
+    off, on = tu.LossConfig(), tu.LossConfig(w_tolerance=10.0, tracking_margin=0.002)
+    extra = float(tu.scenario_loss(one, on, robot)) - float(tu.scenario_loss(one, off, robot))
+    err = np.linalg.norm(np.asarray(one.xi_ref) - np.asarray(one.xi), axis=-1)
+    t = on.hinge_temperature * (0.05 - 0.002)
+    hinge = (t * np.logaddexp(0.0, (err - 0.002) / t) / (0.05 - 0.002)) ** 2
+    assert extra == pytest.approx(10.0 * hinge.mean(), rel=1e-3)  # off by default: the loss is unchanged
+    with pytest.raises(ValueError, match="tracking_margin"):
+        tu.LossConfig(tracking_margin=0.05)
