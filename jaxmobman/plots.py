@@ -239,8 +239,8 @@ def controllers_transfer_figure(result: dict, path: str | Path | None = None):
             x = np.arange(len(names)) + (j - 0.5) * 0.35
             cells = [result["controllers"][n][f"{tier}_{label}"] for n in names]
             y = np.array([c["success_rate"] for c in cells])
-            lo = y - np.array([c["success_ci95"][0] for c in cells])
-            hi = np.array([c["success_ci95"][1] for c in cells]) - y
+            lo = np.maximum(y - np.array([c["success_ci95"][0] for c in cells]), 0.0)  # rounding at 0 and 1
+            hi = np.maximum(np.array([c["success_ci95"][1] for c in cells]) - y, 0.0)
             ax.bar(x, y, 0.35, color=colour, label=label, alpha=0.8)
             ax.errorbar(x, y, yerr=[lo, hi], fmt="none", ecolor="k", capsize=3, lw=1)
         ax.set_xticks(np.arange(len(names)), names)
@@ -267,8 +267,8 @@ def pareto_figure(result: dict, path: str | Path | None = None):
         x = [r["speed_ratio"] for r in tuned]
         y = [r["unsafe_rate"] for r in tuned]
         err = [
-            [r["unsafe_rate"] - r["unsafe_ci95"][0] for r in tuned],
-            [r["unsafe_ci95"][1] - r["unsafe_rate"] for r in tuned],
+            [max(r["unsafe_rate"] - r["unsafe_ci95"][0], 0.0) for r in tuned],  # rounding at 0
+            [max(r["unsafe_ci95"][1] - r["unsafe_rate"], 0.0) for r in tuned],
         ]
         ax1.errorbar(x, y, yerr=err, fmt="o-", color=colour, capsize=3, label=name)
         ax1.plot([defaults["speed_ratio"]], [defaults["unsafe_rate"]], "o", mfc="none", color=colour, ms=9)
