@@ -241,12 +241,10 @@ def controllers_transfer_figure(result: dict, path: str | Path | None = None):
             y = np.array([c["success_rate"] for c in cells])
             lo = np.maximum(y - np.array([c["success_ci95"][0] for c in cells]), 0.0)  # rounding at 0 and 1
             hi = np.maximum(np.array([c["success_ci95"][1] for c in cells]) - y, 0.0)
-            ax.bar(x, y, 0.35, color=colour, label=label, alpha=0.8)
-            ax.errorbar(x, y, yerr=[lo, hi], fmt="none", ecolor="k", capsize=3, lw=1)
+            ax.errorbar(x, y, yerr=[lo, hi], fmt="o", color=colour, ecolor=colour, capsize=4, ms=7, label=label)
         ax.set_xticks(np.arange(len(names)), names)
         n = result["n_test"] if tier == "kinematic" else result["n_mujoco"]
         ax.set_title(f"{tier} tier, {n} held-out scenarios", fontsize=9)
-        ax.set_ylim(max(0.0, ax.get_ylim()[0]), 1.01)
         ax.grid(alpha=0.3, axis="y")
     axes[0].set_ylabel("success rate (95 % interval)")
     axes[0].legend(fontsize=8)
