@@ -147,6 +147,7 @@ def run_study(
             for seed in seeds:
                 folder = out / _slug(label) / f"it{its}" / f"seed{seed}"
                 log(f"=== {label}, {its} gradient iterations, seed {seed} -> {folder}")
+                release_programs()
                 result = compare_methods(
                     folder,
                     iterations=its,
@@ -312,9 +313,25 @@ def _sets(generator: GeneratorConfig, robot: Robot, seed: int, n_train: int, n_v
     return train, val, test
 
 
+def release_programs() -> None:
+    """Drop every compiled program held in memory (JAX's caches and the validation programs).
+
+    A study compiles new programs for every controller and loss; kept, their machine code
+    exhausted this machine's memory maps (LLVM's "Unable to allocate section memory") after a
+    dozen tuning runs in one process. The persistent compilation cache makes the recompilations
+    that follow cheap.
+    """
+    from jaxmobman.tuning import _validation_fn
+
+    _validation_fn.cache_clear()
+    jax.clear_caches()
+
+
 def _tune_one(folder, problem, robot, parameters, train, val, progress, log, **config) -> tuple[tuple, Gains]:
     """One resumable gradient tuning run into ``folder``: ``(tuned fields, best gains)``."""
     from jaxmobman.tuning import TuneConfig, tune
+
+    release_programs()
 
     names = all_parameters(problem, robot) if parameters == "all" else tuple(parameters)
     config = TuneConfig(
