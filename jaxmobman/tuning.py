@@ -533,7 +533,11 @@ def tune(
     if resume and checkpoint.exists():
         with open(checkpoint, "rb") as f:
             saved = pickle.load(f)
-        if saved["config"] != config.to_dict() or saved["loss_config"] != dataclasses.asdict(problem.loss):
+        same_config = _same_settings(saved["config"], config.to_dict(), TuneConfig().to_dict())
+        same_loss = _same_settings(
+            saved["loss_config"], dataclasses.asdict(problem.loss), dataclasses.asdict(LossConfig())
+        )
+        if not (same_config and same_loss):
             raise ValueError(
                 f"--resume: {checkpoint} belongs to a tuning run with another configuration; "
                 "rerun without --resume to start over"
@@ -599,6 +603,12 @@ def tune(
     _write_json(out / "history.json", history)
     atomic_write(checkpoint, lambda f: pickle.dump({**pickle.loads(checkpoint.read_bytes()), "history": history}, f))
     return history
+
+
+def _same_settings(saved: dict, now: dict, defaults: dict) -> bool:
+    """Whether a checkpoint's settings are the run's: a setting the checkpoint lacks (added to
+    the code since) counts as its default value, so such runs still resume."""
+    return all(saved.get(k, defaults.get(k)) == now.get(k, defaults.get(k)) for k in set(saved) | set(now))
 
 
 def held_out(

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import pickle
 
 import jax
 import jax.numpy as jnp
@@ -248,3 +249,9 @@ def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkey
     assert (tmp_path / "parts" / "gains.json").read_text() == (tmp_path / "whole" / "gains.json").read_text()
     with pytest.raises(ValueError, match="another configuration"):
         tu.tune(dataclasses.replace(config, seed=1), tmp_path / "parts", progress=False, resume=True)
+    # A checkpoint written before a setting existed resumes, the setting taking its default.
+    saved = pickle.loads((tmp_path / "parts" / "checkpoint.pkl").read_bytes())
+    saved["loss_config"].pop("w_tolerance")
+    (tmp_path / "parts" / "checkpoint.pkl").write_bytes(pickle.dumps(saved))
+    again = tu.tune(config, tmp_path / "parts", progress=False, resume=True)
+    assert again["records"] == resumed["records"]
