@@ -54,7 +54,7 @@ test: $(STAMP) lint browser
 
 ## The slow cases only.
 test-slow: $(STAMP)
-	$(BIN)/pytest -q -m slow
+	$(BIN)/pytest -q -m slow -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 test-all: $(STAMP) lint browser
 	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile

@@ -84,20 +84,24 @@ def test_no_nan_gradient_at_singular_or_touching_states():
             [0.5, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0],  # platform touching the obstacle
         ]
     )
-    obstacles = jnp.asarray([[[3.0, 3.0]], [[3.0, 3.0]], [[3.0, 3.0]], [[0.35, 0.0]]])
+    # One obstacle in each field's first slot, the other 11 masked: the shapes of the CLI test's
+    # minibatch halves (2 scenarios x 100 steps x 12 slots), so both compile one program.
+    first = jnp.asarray([[3.0, 3.0], [3.0, 3.0], [3.0, 3.0], [0.35, 0.0]])[:, None, :]
+    obstacles = jnp.concatenate([first, jnp.full((4, 11, 2), 30.0)], axis=1)
     sc = Scenario(
-        joystick=jnp.tile(jnp.asarray([0.3, 0.1]), (4, 60, 1)),
+        joystick=jnp.tile(jnp.asarray([0.3, 0.1]), (4, 100, 1)),
         obstacles=obstacles,
-        obstacle_mask=jnp.ones((4, 1), bool),
+        obstacle_mask=jnp.arange(12)[None, :].repeat(4, 0) == 0,
         q0=q0,
     )
     names = tu.all_parameters()  # every gain the paper's controller reads
     theta = tu.gains_to_theta(base, names)
-    loss, grad = tu.loss_and_grad(tu.Problem(), robot, base, theta, sc)
-    assert np.isfinite(float(loss))
-    flat = tu.flatten_theta(grad, names)
-    assert np.all(np.isfinite(flat))
-    assert np.count_nonzero(flat) > 10  # the gains reach the loss
+    for half in (sc[:2], sc[2:]):
+        loss, grad = tu.loss_and_grad(tu.Problem(), robot, base, theta, half)
+        assert np.isfinite(float(loss))
+        flat = tu.flatten_theta(grad, names)
+        assert np.all(np.isfinite(flat))
+        assert np.count_nonzero(flat) > 10  # the gains reach the loss
 
 
 @pytest.mark.slow
