@@ -10,7 +10,6 @@ program (``memory_analysis()``: temporaries plus arguments and outputs); compile
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -90,10 +89,10 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name} = {getattr(args, name)}: expected an integer >= 1")
     print(f"gradient benchmark: N = {args.n}, T = {args.horizon}, float32, one device")
     record = run(args.n, args.horizon, args.repeats)
-    from jaxmobman._util import atomic_write
+    from jaxmobman._util import write_json
 
     out = Path(args.out)
-    atomic_write(out, lambda f: f.write(json.dumps(record, indent=2).encode()))
+    write_json(out, record)
     print(f"wrote {out}")
     return 0
 

@@ -28,7 +28,6 @@ import functools
 import glob
 import importlib
 import inspect
-import json
 import os
 import re
 import sys
@@ -162,12 +161,10 @@ def hlo_counts(hlo: str, substeps: int) -> dict:
         return total
 
     # The outer scan: the while loop of the entry computation with the longest body.
-    entry = next(name for name in comps if name.startswith("main") or name.startswith("ENTRY"))
     whiles = [line for name in comps for line in comps[name] if _op(line) == "while"]
     bodies = {body_of(line) for line in whiles}
     inner = {body_of(line) for name in bodies for line in comps[name] if _op(line) == "while"}
     outer = [b for b in bodies if b not in inner]
-    del entry
     body = max(outer, key=lambda b: len(comps[b]))
     counts = count(body)
     return {"kernels_per_step": counts.pop("kernels", 0), "transcendentals_per_step": dict(counts)}
@@ -289,31 +286,28 @@ def format_record(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from jaxmobman.cli import _positive_int, configure_host_devices  # stdlib only until called
+
     parser = argparse.ArgumentParser(prog="benchmarks/profile_sweep.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--controller", default="paper")
-    parser.add_argument("--n", type=int, default=128, help="scenarios on the device (default 128)")
-    parser.add_argument("--horizon", type=int, default=500)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--n", type=_positive_int("--n"), default=128, help="scenarios on the device (default 128)")
+    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=500)
+    parser.add_argument("--repeats", type=_positive_int("--repeats"), default=3)
     parser.add_argument("--out", default="runs/profile_sweep.json")
     args = parser.parse_args(argv)
-    for name in ("n", "horizon", "repeats"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name} = {getattr(args, name)}: expected an integer >= 1")
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_enable_xprof_traceme" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_enable_xprof_traceme=true".strip()
-    from jaxmobman.cli import configure_host_devices
-
     configure_host_devices(1)
     from jaxmobman.controllers import CONTROLLERS
 
     if args.controller not in CONTROLLERS:
         parser.error(f"--controller = {args.controller!r}: expected one of {sorted(CONTROLLERS)}")
     record = run(args.controller, args.n, args.horizon, args.repeats)
-    from jaxmobman._util import atomic_write
+    from jaxmobman._util import write_json
 
     out = Path(args.out)
-    atomic_write(out, lambda f: f.write(json.dumps(record, indent=2).encode()))
+    write_json(out, record)
     print(f"wrote {out}")
     return 0
 

@@ -22,6 +22,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
+from jaxmobman.cli import _positive_int
+
+
 def _ints(flag):
     def parse(text):
         try:
@@ -44,18 +47,15 @@ def main(argv: list[str] | None = None) -> int:
         "--sets", default="W,K,alpha_max;all", help="parameter sets separated by ';' (default 'W,K,alpha_max;all')"
     )
     parser.add_argument("--controller", default="paper", help="the controller tuned (default paper)")
-    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--batch-size", type=_positive_int("--batch-size"), default=32)
     parser.add_argument("--budget-ratio", type=float, default=5.0, help="gradient-free rollouts / gradient rollouts")
-    parser.add_argument("--n-train", type=int, default=512)
-    parser.add_argument("--n-val", type=int, default=256)
-    parser.add_argument("--n-test", type=int, default=2048)
-    parser.add_argument("--horizon", type=int, default=2000)
-    parser.add_argument("--validate-every", type=int, default=10)
+    parser.add_argument("--n-train", type=_positive_int("--n-train"), default=512)
+    parser.add_argument("--n-val", type=_positive_int("--n-val"), default=256)
+    parser.add_argument("--n-test", type=_positive_int("--n-test"), default=2048)
+    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=2000)
+    parser.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    for name in ("batch_size", "n_train", "n_val", "n_test", "horizon", "validate_every"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} = {getattr(args, name)}: expected an integer >= 1")
     if not args.budget_ratio > 0:
         parser.error(f"--budget-ratio = {args.budget_ratio}: expected > 0")
 

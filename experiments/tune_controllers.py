@@ -25,23 +25,25 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from jaxmobman.cli import _positive_int
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/tune_controllers")
     parser.add_argument("--controllers", default="paper,paper-2006,qp,paper-qp")
     parser.add_argument("--parameters", default="all", help="fields of Gains, comma-separated, or 'all'")
-    parser.add_argument("--iterations", type=int, default=60)
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--n-train", type=int, default=256)
-    parser.add_argument("--n-val", type=int, default=128)
-    parser.add_argument("--n-test", type=int, default=1024)
-    parser.add_argument("--n-mujoco", type=int, default=256)
-    parser.add_argument("--horizon", type=int, default=1000)
+    parser.add_argument("--iterations", type=_positive_int("--iterations"), default=60)
+    parser.add_argument("--batch-size", type=_positive_int("--batch-size"), default=32)
+    parser.add_argument("--n-train", type=_positive_int("--n-train"), default=256)
+    parser.add_argument("--n-val", type=_positive_int("--n-val"), default=128)
+    parser.add_argument("--n-test", type=_positive_int("--n-test"), default=1024)
+    parser.add_argument("--n-mujoco", type=_positive_int("--n-mujoco"), default=256)
+    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=1000)
     parser.add_argument("--layout", default="corridor")
     parser.add_argument("--aggressiveness", type=float, default=1.0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--validate-every", type=int, default=10)
+    parser.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
         "--w-tolerance", type=float, default=0.0, help="weight of the loss's 5 cm tracking-tolerance hinge (default 0)"
@@ -49,9 +51,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pareto", action="store_true", help="safety against speed over --speed-weights")
     parser.add_argument("--speed-weights", default="0.25,1,4", help="w_speed of the loss, one tuning each")
     args = parser.parse_args(argv)
-    for name in ("iterations", "batch_size", "n_train", "n_val", "n_test", "n_mujoco", "horizon", "validate_every"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} = {getattr(args, name)}: expected an integer >= 1")
     if args.batch_size > args.n_train:
         parser.error(f"--batch-size = {args.batch_size}: expected <= --n-train = {args.n_train}")
 

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import pickle
 import time
@@ -62,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxmobman._util import atomic_write, ordered_mean, ordered_sum, safe_norm
+from jaxmobman._util import atomic_write, ordered_mean, ordered_sum, safe_norm, write_json
 from jaxmobman.closed_loop import Trajectory, _rollout, map_chunks
 from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
@@ -402,10 +401,15 @@ def _validation_fn(problem: Problem, dt: float) -> Callable:
 
 def evaluate(problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, chunk_size: int = 256) -> dict:
     """Exact metrics summary (as in ``summary.json``) and mean surrogate loss of ``gains`` on a set."""
+    return evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size)[0]
+
+
+def evaluate_with_metrics(problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, chunk_size: int = 256):
+    """``(summary, metrics)``: :func:`evaluate`'s summary and every scenario's metrics (NumPy)."""
     metrics, losses = map_chunks(_validation_fn(problem, scenarios.dt), scenarios, chunk_size, shared=(robot, gains))
     summary = summarize(metrics, constraint_names(problem.exact_controller))
     summary["loss"] = float(np.mean(losses))
-    return summary
+    return summary, metrics
 
 
 # --------------------------------------------------------------------------------------------------
@@ -479,13 +483,28 @@ class TuneConfig:
         return d
 
 
+def consecutive_sets(
+    seed: int, sizes: tuple[int, ...], generator: GeneratorConfig, robot: Robot, start: int = 0
+) -> tuple[Scenario, ...]:
+    """Sets of ``sizes`` scenarios from consecutive index ranges of ``seed``'s scenario stream,
+    the first from index ``start``."""
+    key, sets = jax.random.key(seed), []
+    for n in sizes:
+        sets.append(random_scenarios(key, n, generator, robot, start=start))
+        start += n
+    return tuple(sets)
+
+
 def scenario_sets(config: TuneConfig, robot: Robot, generator: GeneratorConfig | None = None):
     """Training and validation sets: disjoint index ranges of the scenario stream of ``seed``."""
     generator = generator or GeneratorConfig(horizon=config.horizon)
-    key = jax.random.key(config.seed)
-    train = random_scenarios(key, config.n_train, generator, robot, start=0)
-    val = random_scenarios(key, config.n_val, generator, robot, start=config.n_train)
-    return train, val
+    return consecutive_sets(config.seed, (config.n_train, config.n_val), generator, robot)
+
+
+def held_out_set(seed: int, n_train: int, n_val: int, n_test: int, generator: GeneratorConfig, robot: Robot):
+    """The held-out set: the ``n_test`` scenarios of ``seed``'s stream after the training and
+    validation sets."""
+    return consecutive_sets(seed, (n_test,), generator, robot, start=n_train + n_val)[0]
 
 
 def tune(
@@ -629,7 +648,7 @@ def held_out(
     problem = Problem() if problem is None else problem
     out = Path(out)
     generator = GeneratorConfig(horizon=config.horizon)
-    test = random_scenarios(jax.random.key(config.seed), n_test, generator, robot, start=config.n_train + config.n_val)
+    test = held_out_set(config.seed, config.n_train, config.n_val, n_test, generator, robot)
     tuned = Gains.load(out / "gains.json")
     results = {}
     for name, gains, file in (("defaults", base, "summary_defaults.json"), ("tuned", tuned, "summary.json")):
@@ -899,7 +918,7 @@ def _write_gains(path: Path, gains: Gains) -> None:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    atomic_write(path, lambda f: f.write(json.dumps(data, indent=1).encode()))
+    write_json(path, data, indent=1)
 
 
 def _progress(total: int, enabled: bool, desc: str):

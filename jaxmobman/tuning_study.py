@@ -1,9 +1,9 @@
 """Gradient tuning against black-box search over seeds, budgets and parameter sets, with intervals.
 
-:func:`run_study` repeats :func:`jaxmobman.tuning.compare_methods` (gradient, CMA-ES, random
-search; the gradient-free methods given ``budget_ratio`` times the gradient's rollouts) for every
-seed, every gradient budget and every parameter set, each in its own folder (every run resumes).
-(and the randomised-smoothing gradient, ``method="smoothed"``, with the gradient-free budget).
+:func:`run_study` repeats :func:`jaxmobman.tuning.compare_methods` (the gradient; CMA-ES, random
+search and the randomised-smoothing gradient ``method="smoothed"``, given ``budget_ratio`` times
+the gradient's rollouts) for every seed, every gradient budget and every parameter set, each in its
+own folder (every run resumes).
 For each run it also draws the **held-out learning curve** of each method: the held-out loss of
 the gains the method would hand over at that point (the best so far on the validation set)
 against the training rollouts spent. The held-out set is the one :func:`~jaxmobman.tuning.held_out`
@@ -32,21 +32,29 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxmobman._util import write_json
 from jaxmobman.control import Gains
+from jaxmobman.controllers import CONTROLLERS, make_controller
 from jaxmobman.metrics import wilson_interval
 from jaxmobman.robot import Robot
-from jaxmobman.scenario import GeneratorConfig, random_scenarios
+from jaxmobman.scenario import GeneratorConfig
 from jaxmobman.tuning import (
     DEFAULT_PARAMETERS,
     LossConfig,
     Problem,
-    _write_json,
     all_parameters,
     compare_methods,
+    consecutive_sets,
     evaluate,
+    evaluate_with_metrics,
+    held_out_set,
 )
 
 METHODS = ("grad", "smoothed", "cmaes", "random")
+
+
+def _write(path: Path, data) -> None:
+    write_json(path, data, indent=1)  # the tuning runs' own files' layout
 
 
 def t_interval(values) -> tuple[float, float, float]:
@@ -101,7 +109,7 @@ def _curves(folder: Path, histories: dict, problem: Problem, robot: Robot, test)
         else:
             curves[method] = held_out_curve(history, problem, robot, test)
         saved[method] = {"stamp": stamp, "curve": curves[method]}
-    _write_json(path, {m: saved[m] for m in histories})
+    _write(path, {m: saved[m] for m in histories})
     return curves
 
 
@@ -165,9 +173,7 @@ def run_study(
                     parameters=parameters,
                     problem=problem,
                 )
-                test = random_scenarios(
-                    jax.random.key(seed), n_test, GeneratorConfig(horizon=horizon), robot, start=n_train + n_val
-                )
+                test = held_out_set(seed, n_train, n_val, n_test, GeneratorConfig(horizon=horizon), robot)
                 curves = _curves(folder, result["histories"], problem, robot, test)
                 runs.append({"set": label, "iterations": its, "seed": seed, "result": result, "curves": curves})
     study = summarize_study(runs, parameter_sets, n_test)
@@ -180,7 +186,7 @@ def run_study(
         n_val=n_val,
         horizon=horizon,
     )
-    _write_json(out / "study.json", study)
+    _write(out / "study.json", study)
     study_curves_figure(runs, out / "study_curves.png")
     return study
 
@@ -279,18 +285,12 @@ def evaluate_tier(problem: Problem, robot: Robot, gains: Gains, scenarios, tier:
     from jaxmobman.metrics import summarize
     from jaxmobman.plants import make_plant
     from jaxmobman.sweep import metrics_function
-    from jaxmobman.tuning import _validation_fn
 
-    names = constraint_names(problem.exact_controller)
     if tier == "kinematic":
-        metrics, losses = map_chunks(_validation_fn(problem, scenarios.dt), scenarios, 256, shared=(robot, gains))
-        summary = summarize(metrics, names)
-        summary["loss"] = float(np.mean(losses))
-    else:
-        fn = metrics_function(make_plant(tier, robot), problem.exact_controller, robot, gains, scenarios.dt)
-        metrics = map_chunks(fn, scenarios, 256, devices=jax.local_devices()[:1])
-        summary = summarize(metrics, names)
-    return summary, metrics
+        return evaluate_with_metrics(problem, robot, gains, scenarios)
+    fn = metrics_function(make_plant(tier, robot), problem.exact_controller, robot, gains, scenarios.dt)
+    metrics = map_chunks(fn, scenarios, 256, devices=jax.local_devices()[:1])
+    return summarize(metrics, constraint_names(problem.exact_controller)), metrics
 
 
 def _paired(a: np.ndarray, b: np.ndarray) -> dict:
@@ -302,15 +302,6 @@ def _paired(a: np.ndarray, b: np.ndarray) -> dict:
 #: The scenario distribution the controllers are tuned on: corridors, full aggressiveness, 10 s
 #: (the defaults fail now and then there; on the default distribution almost never).
 HARD = GeneratorConfig(horizon=1000, layout="corridor", aggressiveness=1.0)
-
-
-def _sets(generator: GeneratorConfig, robot: Robot, seed: int, n_train: int, n_val: int, n_test: int):
-    """Training, validation and held-out sets: consecutive index ranges of the seed's stream."""
-    key = jax.random.key(seed)
-    train = random_scenarios(key, n_train, generator, robot, start=0)
-    val = random_scenarios(key, n_val, generator, robot, start=n_train)
-    test = random_scenarios(key, n_test, generator, robot, start=n_train + n_val)
-    return train, val, test
 
 
 def release_programs() -> None:
@@ -344,7 +335,7 @@ def _tune_one(folder, problem, robot, parameters, train, val, progress, log, **c
 
 def tune_controllers(
     out: str | Path,
-    controllers: tuple[str, ...] = ("paper", "paper-2006", "qp", "paper-qp"),
+    controllers: tuple[str, ...] = CONTROLLERS,
     generator: GeneratorConfig | None = None,
     parameters: str | tuple[str, ...] = "all",
     iterations: int = 60,
@@ -368,18 +359,18 @@ def tune_controllers(
     checkpoint.pkl, then transfer.json); writes ``out/controllers.json`` and
     ``out/controllers.png``. Returns the table.
     """
-    from jaxmobman.controllers import make_controller
     from jaxmobman.plots import controllers_transfer_figure
 
     out = Path(out)
     robot = Robot()
     generator = HARD if generator is None else generator
-    train, val, test = _sets(generator, robot, seed, n_train, n_val, n_test)
+    loss = LossConfig() if loss is None else loss
+    train, val, test = consecutive_sets(seed, (n_train, n_val, n_test), generator, robot)
     physical = test[: min(n_mujoco, n_test)]
+    run = dict(iterations=iterations, batch_size=batch_size, seed=seed, validate_every=validate_every)
     table = {}
     for name in controllers:
-        problem = Problem(exact=make_controller(name), loss=LossConfig() if loss is None else loss)
-        run = dict(iterations=iterations, batch_size=batch_size, seed=seed, validate_every=validate_every)
+        problem = Problem(exact=make_controller(name), loss=loss)
         names, tuned = _tune_one(out / name, problem, robot, parameters, train, val, progress, log, **run)
         entry = {"parameters": list(names)}
         keys = ("n", "success_rate", "success_ci95", "collision_rate", "tracking_failure_rate", "loss")
@@ -392,7 +383,7 @@ def tune_controllers(
                 lo, hi = summary["success_ci95"]
                 log(f"  {tier:<9} {label:<8} success {summary['success_rate']:.4f} [{lo:.4f}, {hi:.4f}]")
             entry[f"{tier}_paired"] = _paired(success["defaults"], success["tuned"])
-        _write_json(out / name / "transfer.json", entry)
+        _write(out / name / "transfer.json", entry)
         table[name] = entry
     result = {
         "generator": {k: getattr(generator, k) for k in ("horizon", "layout", "aggressiveness", "n_obstacles")},
@@ -400,10 +391,10 @@ def tune_controllers(
         "iterations": iterations,
         "n_test": n_test,
         "n_mujoco": len(physical.q0),
-        "loss": dataclasses.asdict(LossConfig() if loss is None else loss),
+        "loss": dataclasses.asdict(loss),
         "controllers": table,
     }
-    _write_json(out / "controllers.json", result)
+    _write(out / "controllers.json", result)
     controllers_transfer_figure(result, out / "controllers.png")
     return result
 
@@ -439,7 +430,7 @@ SPEED_WEIGHTS = (0.25, 1.0, 4.0)
 
 def pareto_fronts(
     out: str | Path,
-    controllers: tuple[str, ...] = ("paper", "paper-2006", "qp", "paper-qp"),
+    controllers: tuple[str, ...] = CONTROLLERS,
     speed_weights: tuple[float, ...] = SPEED_WEIGHTS,
     generator: GeneratorConfig | None = None,
     parameters: str | tuple[str, ...] = "all",
@@ -461,27 +452,27 @@ def pareto_fronts(
     Runs go to ``out/<controller>/w_speed=<w>/`` (resumable); writes ``out/pareto.json`` and
     ``out/pareto.png``. Returns the points.
     """
-    from jaxmobman.controllers import make_controller
     from jaxmobman.plots import pareto_figure
 
     out = Path(out)
     robot = Robot()
     generator = HARD if generator is None else generator
-    train, val, test = _sets(generator, robot, seed, n_train, n_val, n_test)
+    loss = LossConfig() if loss is None else loss
+    train, val, test = consecutive_sets(seed, (n_train, n_val, n_test), generator, robot)
+    run = dict(iterations=iterations, batch_size=batch_size, seed=seed, validate_every=validate_every)
     points: dict = {}
     for name in controllers:
         base_problem = Problem(exact=make_controller(name))
         rows = [dict(_point(*evaluate_tier(base_problem, robot, Gains(), test, "kinematic")), label="defaults")]
         for w in speed_weights:
-            problem = dataclasses.replace(base_problem, loss=dataclasses.replace(loss or LossConfig(), w_speed=w))
-            run = dict(iterations=iterations, batch_size=batch_size, seed=seed, validate_every=validate_every)
+            problem = dataclasses.replace(base_problem, loss=dataclasses.replace(loss, w_speed=w))
             folder = out / name / f"w_speed={w:g}"
             _, tuned = _tune_one(folder, problem, robot, parameters, train, val, progress, log, **run)
             point = _point(*evaluate_tier(problem, robot, tuned, test, "kinematic"))
             rows.append(dict(point, label=folder.name, w_speed=w))
         points[name] = rows
     result = {"n_test": n_test, "speed_weights": list(speed_weights), "iterations": iterations, "points": points}
-    _write_json(out / "pareto.json", result)
+    _write(out / "pareto.json", result)
     pareto_figure(result, out / "pareto.png")
     return result
 

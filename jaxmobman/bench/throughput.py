@@ -18,7 +18,6 @@ are measured in the same process minutes apart). The record is printed and writt
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import resource
@@ -296,10 +295,10 @@ def main(argv: list[str] | None = None) -> int:
         record = run(n=64, horizon=50, chunk=32, numpy_horizon=20, loop_steps=20, memory_n=0, repeats=1, quick=True)
     else:
         record = run(n=args.n, horizon=args.horizon, repeats=args.repeats)
-    from jaxmobman._util import atomic_write
+    from jaxmobman._util import write_json
 
     out = Path(args.out)
-    atomic_write(out, lambda f: f.write(json.dumps(record, indent=2).encode()))
+    write_json(out, record)
     print(f"wrote {out}")
     return 0
 
