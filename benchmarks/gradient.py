@@ -3,8 +3,10 @@ checkpointing (``python benchmarks/gradient.py [--n 1024 --horizon 2000 --out FI
 
 Measured in one process, float32, on one device (the train step is one program): the jitted
 forward loss over N scenarios, ``jax.value_and_grad`` of it through the checkpointed scan (what
-``jaxmobman tune`` uses) and through the plain scan. Memory is XLA's own account of each compiled
-program (``memory_analysis()``: temporaries plus arguments and outputs); compile time apart.
+``jaxmobman tune`` uses), through the plain scan, and in forward mode (one tangent per tuned
+number, what ``jaxmobman tune --tier mjx`` uses; ``--tier mjx`` here measures that one and MJX's
+forward pass). Memory is XLA's own account of each compiled program (``memory_analysis()``:
+temporaries plus arguments and outputs); compile time apart.
 """
 
 from __future__ import annotations
@@ -27,28 +29,34 @@ def _mb(compiled) -> float | None:
     return total / 2**20
 
 
-def run(n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print) -> dict:
+def run(n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print, tier: str = "kinematic") -> dict:
     import dataclasses
 
     import jax
 
     import jaxmobman as jm
     from jaxmobman import tuning as tu
+    from jaxmobman.plants import make_plant
     from jaxmobman.scenario import GeneratorConfig
 
     robot, base = jm.Robot(), jm.Gains()
     batch = jm.random_scenarios(jax.random.key(0), n, GeneratorConfig(horizon=horizon), robot)
     theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
-    problem = tu.Problem()
+    problem = tu.Problem(plant=make_plant(tier, robot))
     plain = dataclasses.replace(problem, checkpoint=False)
-    programs = {
-        "forward": jax.jit(lambda th, sc: tu.batch_loss(plain, robot, base, th, sc)),
-        "gradient_checkpointed": jax.jit(
+    programs = {"forward": jax.jit(lambda th, sc: tu.batch_loss(plain, robot, base, th, sc))}
+    if tier == "kinematic":  # reverse mode (MJX's solver loop has none)
+        programs["gradient_checkpointed"] = jax.jit(
             jax.value_and_grad(lambda th, sc: tu.batch_loss(problem, robot, base, th, sc))
-        ),
-        "gradient_plain": jax.jit(jax.value_and_grad(lambda th, sc: tu.batch_loss(plain, robot, base, th, sc))),
-    }
-    record = {"benchmark": "gradient", "n": n, "horizon": horizon, "dtype": "float32"}
+        )
+        programs["gradient_plain"] = jax.jit(
+            jax.value_and_grad(lambda th, sc: tu.batch_loss(plain, robot, base, th, sc))
+        )
+    # Forward mode: one tangent per tuned number, batched; no tape, so no checkpoint needed.
+    programs["gradient_forward_mode"] = jax.jit(
+        lambda th, sc: tu.forward_value_and_grad(lambda t: tu.batch_loss(plain, robot, base, t, sc), th)
+    )
+    record = {"benchmark": "gradient", "tier": tier, "n": n, "horizon": horizon, "dtype": "float32"}
     for name, fn in programs.items():
         t0 = time.perf_counter()
         compiled = fn.lower(theta, batch).compile()
@@ -58,6 +66,10 @@ def run(n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print) -> dict
         record[name] = {"s": best, "compile_s": compile_s, "memory_mb": _mb(compiled)}
         log(f"  {name}: {best:.2f} s (compile {compile_s:.1f} s), XLA memory {record[name]['memory_mb']:.0f} MB")
     f = record["forward"]["s"]
+    record["ratio_forward_mode_gradient_vs_forward"] = record["gradient_forward_mode"]["s"] / f
+    if tier != "kinematic":
+        log(f"gradient / forward = {record['ratio_forward_mode_gradient_vs_forward']:.2f}x (forward mode)")
+        return record
     record["ratio_gradient_vs_forward"] = record["gradient_checkpointed"]["s"] / f
     record["ratio_plain_gradient_vs_forward"] = record["gradient_plain"]["s"] / f
     record["memory_ratio_plain_vs_checkpointed"] = (
@@ -65,7 +77,8 @@ def run(n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print) -> dict
     )
     log(
         f"gradient / forward = {record['ratio_gradient_vs_forward']:.2f}x checkpointed, "
-        f"{record['ratio_plain_gradient_vs_forward']:.2f}x plain; memory plain / checkpointed = "
+        f"{record['ratio_plain_gradient_vs_forward']:.2f}x plain, "
+        f"{record['ratio_forward_mode_gradient_vs_forward']:.2f}x forward mode; memory plain / checkpointed = "
         f"{record['memory_ratio_plain_vs_checkpointed']:.1f}x"
     )
     return record
@@ -83,12 +96,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", default="runs/bench_gradient.json")
+    parser.add_argument(
+        "--tier", choices=("kinematic", "mjx"), default="kinematic", help="mjx: forward mode only (default kinematic)"
+    )
     args = parser.parse_args(argv)
+    if args.tier == "mjx":
+        from jaxmobman.cli import configure_xla_for_mjx
+
+        configure_xla_for_mjx()
     for name in ("n", "horizon", "repeats"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} = {getattr(args, name)}: expected an integer >= 1")
-    print(f"gradient benchmark: N = {args.n}, T = {args.horizon}, float32, one device")
-    record = run(args.n, args.horizon, args.repeats)
+    print(f"gradient benchmark: {args.tier} tier, N = {args.n}, T = {args.horizon}, float32, one device")
+    record = run(args.n, args.horizon, args.repeats, tier=args.tier)
     from jaxmobman._util import write_json
 
     out = Path(args.out)

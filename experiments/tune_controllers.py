@@ -12,6 +12,11 @@ of them). Writes ``controllers.json`` (success with 95 % Wilson intervals, the s
 of the two gains succeeds in, the surrogate loss), ``controllers.png`` and one folder per
 controller. An interrupted run resumes where it stopped.
 
+With ``--mujoco-iterations G``, each controller is then tuned through the dynamics tier: G CMA-ES
+generations on C MuJoCo rollouts of the same training scenarios, from its kinematic-tuned gains
+(``--mujoco-parameters``, default W, K, alpha_max), and the result is evaluated on the same C MuJoCo
+held-out scenarios beside the defaults and the kinematic-tuned gains.
+
 With ``--pareto``, instead: each controller tuned once per weighting of the loss's speed term
 (``--speed-weights``), and every tuned set and the defaults placed by held-out unsafe rate,
 5th-percentile clearance and speed ratio (``pareto.json``, ``pareto.png``).
@@ -20,6 +25,7 @@ With ``--pareto``, instead: each controller tuned once per weighting of the loss
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -48,6 +54,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--w-tolerance", type=float, default=0.0, help="weight of the loss's 5 cm tracking-tolerance hinge (default 0)"
     )
+    parser.add_argument(
+        "--mujoco-iterations",
+        type=int,
+        default=0,
+        help="then CMA-ES generations on C MuJoCo rollouts from the kinematic-tuned gains (default 0: none)",
+    )
+    parser.add_argument(
+        "--mujoco-parameters", default="W,K,alpha_max", help="fields tuned on C MuJoCo (default W,K,alpha_max)"
+    )
+    parser.add_argument(
+        "--mujoco-sigma", type=float, default=0.1, help="CMA-ES's initial step on the log-gains there (default 0.1)"
+    )
+    parser.add_argument(
+        "--mujoco-w-saturation",
+        type=float,
+        default=20.0,
+        help="weight of the torque-saturated fraction of steps in the loss there (default 20)",
+    )
     parser.add_argument("--pareto", action="store_true", help="safety against speed over --speed-weights")
     parser.add_argument("--speed-weights", default="0.25,1,4", help="w_speed of the loss, one tuning each")
     args = parser.parse_args(argv)
@@ -66,12 +90,21 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in CONTROLLERS]
     if unknown or not names:
         parser.error(f"--controllers = {args.controllers!r}: expected names among {CONTROLLERS}")
-    parameters = args.parameters
-    if parameters != "all":
+
+    def fields(flag: str, text: str) -> tuple[str, ...]:
         try:
-            parameters = tuning.check_parameters(tuple(p.strip() for p in parameters.split(",") if p.strip()))
+            return tuning.check_parameters(tuple(p.strip() for p in text.split(",") if p.strip()))
         except ValueError as exc:
-            parser.error(f"--parameters: {exc}")
+            parser.error(f"{flag}: {exc}")
+
+    parameters = args.parameters if args.parameters == "all" else fields("--parameters", args.parameters)
+    mujoco_parameters = fields("--mujoco-parameters", args.mujoco_parameters)
+    if args.mujoco_iterations < 0:
+        parser.error(f"--mujoco-iterations = {args.mujoco_iterations}: expected an integer >= 0")
+    if not (math.isfinite(args.mujoco_w_saturation) and args.mujoco_w_saturation >= 0):
+        parser.error(f"--mujoco-w-saturation = {args.mujoco_w_saturation}: expected a finite number >= 0")
+    if not (0 < args.mujoco_sigma < 10):
+        parser.error(f"--mujoco-sigma = {args.mujoco_sigma}: expected a step in (0, 10) on the log-gains")
     try:
         generator = GeneratorConfig(horizon=args.horizon, layout=args.layout, aggressiveness=args.aggressiveness)
     except ValueError as exc:
@@ -105,7 +138,15 @@ def main(argv: list[str] | None = None) -> int:
         print(format_pareto(result))
         print(f"wrote {Path(args.out) / 'pareto.json'} and {Path(args.out) / 'pareto.png'}")
         return 0
-    result = tune_controllers(args.out, n_mujoco=args.n_mujoco, **common)
+    result = tune_controllers(
+        args.out,
+        n_mujoco=args.n_mujoco,
+        mujoco_iterations=args.mujoco_iterations,
+        mujoco_parameters=mujoco_parameters,
+        mujoco_sigma0=args.mujoco_sigma,
+        mujoco_w_saturation=args.mujoco_w_saturation,
+        **common,
+    )
     print(format_controllers(result))
     print(f"wrote {Path(args.out) / 'controllers.json'} and {Path(args.out) / 'controllers.png'}")
     return 0

@@ -232,6 +232,13 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument(
         "--patience", type=int, default=0, help="validations without improvement before stopping (0: never)"
     )
+    tn.add_argument(
+        "--tier",
+        default="kinematic",
+        choices=TIERS,
+        help="plant the rollouts run on (default kinematic); mjx: gradients in forward mode; mujoco (C MuJoCo, "
+        "not differentiable): --method cmaes, smoothed or random. Validation and the held-out set use it too",
+    )
     tn.add_argument("--gains", default=None, help="gains.json to start from (default: the defaults)")
     tn.add_argument("--resume", action="store_true", help="continue an interrupted run from DIR/checkpoint.pkl")
     tn.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -358,7 +365,14 @@ def _tune(parser, args) -> int:
     from jaxmobman import tuning
 
     base = _load_gains(parser, args.gains)
-    problem = tuning.Problem(exact=_make_controller(parser, args))
+    from jaxmobman.plants import make_plant
+
+    if args.method in tuning.GRADIENT_METHODS and args.tier not in tuning.GRADIENT_MODES:
+        parser.error(
+            f"--method {args.method} with --tier {args.tier}: the {args.tier} tier is not differentiable; "
+            f"{tuning.NOT_DIFFERENTIABLE}"
+        )
+    problem = tuning.Problem(exact=_make_controller(parser, args), plant=make_plant(args.tier))
     names = tuple(p.strip() for p in args.parameters.split(",") if p.strip())
     if names == ("all",):
         names = tuning.all_parameters(problem)
@@ -381,7 +395,8 @@ def _tune(parser, args) -> int:
         parser.error(str(exc).replace("TuneConfig.", "--").replace("_", "-"))
     out = _check_writable(parser, args.out)
     print(
-        f"jaxmobman tune: {config.method}, controller {_controller_text(args)}, {config.iterations} iterations, "
+        f"jaxmobman tune: {config.method}, controller {_controller_text(args)}, tier {args.tier}, "
+        f"{config.iterations} iterations, "
         f"minibatches of {config.batch_size} "
         f"from {config.n_train} training scenarios, {config.n_val} validation, {args.n_test} held-out -> {out}"
     )

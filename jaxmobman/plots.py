@@ -231,13 +231,18 @@ def study_curves_figure(runs: list[dict], path: str | Path | None = None):
 
 def controllers_transfer_figure(result: dict, path: str | Path | None = None):
     """Held-out success (95 % Wilson intervals) of every controller with its default and its tuned
-    gains, on the kinematic tier and on C MuJoCo (:func:`jaxmobman.tuning_study.tune_controllers`)."""
+    gains, on the kinematic tier and on C MuJoCo (:func:`jaxmobman.tuning_study.tune_controllers`),
+    and with the gains fine-tuned on C MuJoCo where the run has them."""
     names = list(result["controllers"])
+    fine = all("mujoco_fine_tuned" in result["controllers"][n] for n in names)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
     for ax, tier in zip(axes, ("kinematic", "mujoco")):
-        for j, (label, colour) in enumerate((("defaults", "tab:gray"), ("tuned", "tab:blue"))):
-            x = np.arange(len(names)) + (j - 0.5) * 0.35
-            cells = [result["controllers"][n][f"{tier}_{label}"] for n in names]
+        series = [("defaults", "tab:gray", f"{tier}_defaults"), ("tuned", "tab:blue", f"{tier}_tuned")]
+        if tier == "mujoco" and fine:
+            series.append(("fine-tuned on C MuJoCo", "tab:orange", "mujoco_fine_tuned"))
+        for j, (label, colour, key) in enumerate(series):
+            x = np.arange(len(names)) + (j - (len(series) - 1) / 2) * 0.3
+            cells = [result["controllers"][n][key] for n in names]
             y = np.array([c["success_rate"] for c in cells])
             lo = np.maximum(y - np.array([c["success_ci95"][0] for c in cells]), 0.0)  # rounding at 0 and 1
             hi = np.maximum(np.array([c["success_ci95"][1] for c in cells]) - y, 0.0)
@@ -246,8 +251,8 @@ def controllers_transfer_figure(result: dict, path: str | Path | None = None):
         n = result["n_test"] if tier == "kinematic" else result["n_mujoco"]
         ax.set_title(f"{tier} tier, {n} held-out scenarios", fontsize=9)
         ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=8)
     axes[0].set_ylabel("success rate (95 % interval)")
-    axes[0].legend(fontsize=8)
     fig.tight_layout()
     return _finish(fig, path)
 

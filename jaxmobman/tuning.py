@@ -22,10 +22,12 @@ variable theta chosen so that every value of theta is a valid set of gains:
    L = w_e \overline{\|e\|^2}/e_0^2 + w_c\,\overline{h(c_m - c)^2}/c_m^2
        + w_j\,\overline{h(j_m - m_j)^2}/j_m^2 + w_u\,\overline{h(r - r_m)^2}/(1 - r_m)^2
        + w_s\,(1 - \text{speed ratio}) + w_t\,\overline{h(\|e\| - e_m)^2}/(e_{tol} - e_m)^2
+       + w_\sigma\,\overline{\sigma}
 
 with :math:`h(x) = T \log(1 + e^{x/T})` a smooth hinge of temperature T (:class:`LossConfig`),
 e the tracking error against the filtered set-point (the last term, off by default, relaxes the
-5 cm tracking tolerance of the success test), c the platform clearance, m_j the joint
+5 cm tracking tolerance of the success test; the last, also off by default, counts the steps σ
+with an actuator at its torque limit), c the platform clearance, m_j the joint
 margins, r the largest |u_i|/u_max,i asked of the actuators before the last guard, the overlines
 means over the trajectory. The hinges are the relaxation of the pass/fail tests of the exact
 metrics (collision, joint-limit violation, actuator limit): they carry a gradient before a
@@ -42,6 +44,13 @@ long horizons (figures in :class:`LossConfig`). Evaluation always uses the exact
 gradient clipping, minibatches drawn from a training set, reverse mode through a checkpointed
 scan), ``"cmaes"`` (the ``cma`` library) or ``"random"`` (log-uniform search around the defaults),
 all on the same training and validation sets, and counts the scenario rollouts each spends.
+
+**Tiers.** The rollouts run on :attr:`Problem.plant`, any plant of :mod:`jaxmobman.plants`: the
+kinematic tier (every method; reverse-mode gradients), MJX (every method; its gradients in forward
+mode, :data:`GRADIENT_MODES`, which works with MJX's default solver where reverse mode does not)
+or C MuJoCo (``cmaes``, ``smoothed`` and ``random``: they only evaluate the loss; its rollouts run
+on one JAX device, its physics threads on every core). Validation and the held-out set run on the
+same tier.
 """
 
 from __future__ import annotations
@@ -57,6 +66,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -67,9 +77,10 @@ from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import TRACKING_TOLERANCE, scenario_metrics, summarize
-from jaxmobman.plants import KinematicPlant
+from jaxmobman.plants import MJX_MAX_TANGENT_BATCH, KinematicPlant
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
+from jaxmobman.sweep import tier_chunking
 
 #: Tuned by default.
 DEFAULT_PARAMETERS = ("W", "K", "alpha_max")
@@ -95,6 +106,10 @@ RATIO_MAX = 1.0 - 1e-3
 #: Smallest starting value of a gain mapped by a logarithm or a logit (a gain of 0 starts here).
 _TINY = 1e-6
 METHODS = ("grad", "smoothed", "cmaes", "random")
+#: The methods that differentiate the rollout (the others only evaluate the loss).
+GRADIENT_METHODS = ("grad",)
+#: How each tier's rollouts are differentiated (a tier missing here is not differentiable).
+GRADIENT_MODES = {"kinematic": "reverse", "mjx": "forward"}
 #: Radius (on theta) of the Gaussian smoothing of ``method="smoothed"``.
 SMOOTHING = 0.1
 
@@ -120,6 +135,11 @@ class LossConfig:
       w_tolerance: weight of the tolerance hinge :math:`\overline{h(e - e_m)^2}/(e_{tol} - e_m)^2`,
         the relaxation of the tracking-failure test (the mean squared error alone lets rare
         excursions past 5 cm through); 0 (off) by default, the loss the measured studies used.
+      w_saturation: weight of the fraction of control steps in which an actuator hit its torque
+        (on the kinematic tier, peak acceleration) limit, ``Trajectory.saturated``. A count: no
+        gradient, so it serves the methods that only evaluate the loss. On C MuJoCo it is the
+        frequent precursor of the rare runaway the loss otherwise sees only when it happens (an
+        arm joint driven far past its limit under saturated torques); 0 (off) by default.
     """
 
     tracking_scale: float = 0.01
@@ -135,6 +155,7 @@ class LossConfig:
     w_speed: float = 1.0
     tracking_margin: float = 0.03
     w_tolerance: float = 0.0
+    w_saturation: float = 0.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -177,9 +198,11 @@ def scenario_loss(traj: Trajectory, config: LossConfig, robot: Robot) -> jax.Arr
     slowed = jnp.where(raw > 0, 1.0 - filt / jnp.where(raw > 0, raw, 1.0), 0.0)
     room_e = TRACKING_TOLERANCE - config.tracking_margin
     tolerance = ordered_mean(_hinge(jnp.sqrt(err2 + 1e-12) - config.tracking_margin, room_e, t))
+    saturation = ordered_mean(traj.saturated.astype(err2.dtype))
     return (
         config.w_tracking * tracking
         + config.w_tolerance * tolerance
+        + config.w_saturation * saturation
         + config.w_clearance * clearance
         + config.w_joint * joint
         + config.w_actuator * actuator
@@ -302,7 +325,7 @@ class Problem:
     """What the loss of a gain vector depends on besides the scenarios (static, hashable)."""
 
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
-    plant: KinematicPlant = dataclasses.field(default_factory=KinematicPlant)
+    plant: Any = dataclasses.field(default_factory=KinematicPlant)  # any plant; see "Tiers" above
     priority: tuple[int, ...] | None = PaperController.priority
     checkpoint: bool = True
     exact: Any = None  # the controller tuned (any jaxmobman.controllers.Controller); None: PaperController(priority)
@@ -312,6 +335,21 @@ class Problem:
         # compiled programs.
         if self.exact is None:
             object.__setattr__(self, "exact", PaperController(self.priority))
+
+    @property
+    def tier(self) -> str:
+        """The plant's tier name (``"kinematic"``, ``"mjx"``, ``"mujoco"``)."""
+        return self.plant.name
+
+    @property
+    def gradient_mode(self) -> str | None:
+        """``"reverse"`` or ``"forward"``: how :func:`loss_and_grad` differentiates this tier's
+        rollouts; None where they cannot be differentiated (C MuJoCo)."""
+        return GRADIENT_MODES.get(self.tier)
+
+    def chunking(self, chunk_size: int = 256) -> tuple[int, list | None]:
+        """``(chunk size, devices)`` of this tier's evaluations (:func:`~jaxmobman.sweep.tier_chunking`)."""
+        return tier_chunking(self.tier, chunk_size)
 
     @property
     def exact_controller(self):
@@ -342,8 +380,34 @@ def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenari
 
 @functools.partial(jax.jit, static_argnums=0)
 def loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario):
-    """``(loss, d loss / d theta)`` of a batch (jitted; compiles once per batch shape)."""
-    return jax.value_and_grad(lambda th: batch_loss(problem, robot, base, th, scenarios))(theta)
+    """``(loss, d loss / d theta)`` of a batch (jitted; compiles once per batch shape), in the
+    tier's :attr:`Problem.gradient_mode`: reverse mode, or forward mode with one tangent per
+    tuned number (the tangents batched)."""
+    mode = problem.gradient_mode
+    if mode is None:
+        raise ValueError(f"the {problem.tier} tier is not differentiable: {NOT_DIFFERENTIABLE}")
+
+    def loss(th):
+        return batch_loss(problem, robot, base, th, scenarios)
+
+    if mode == "reverse":
+        return jax.value_and_grad(loss)(theta)
+    return forward_value_and_grad(loss, theta)
+
+
+def forward_value_and_grad(fn: Callable, theta: Any) -> tuple[jax.Array, Any]:
+    """``(fn(theta), d fn / d theta)`` of a scalar ``fn`` in forward mode: one Jacobian-vector
+    product per number of ``theta`` (a pytree), the products batched with ``vmap``."""
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+    basis = jnp.eye(flat.size, dtype=flat.dtype)
+    values, slopes = jax.vmap(lambda v: jax.jvp(lambda x: fn(unravel(x)), (flat,), (v,)))(basis)
+    return values[0], unravel(slopes)
+
+
+#: What to do instead of differentiating a tier that is not differentiable.
+NOT_DIFFERENTIABLE = (
+    "use --method cmaes, smoothed or random (they only evaluate the loss), or the kinematic or mjx tier"
+)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -363,9 +427,9 @@ def split_loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict
     """:func:`loss_and_grad` of the batch cut into ``parts`` equal slices spread over the local
     devices (concurrently), then averaged. The cut does not depend on the device count, so
     neither do the results; with one device the slices run one after the other."""
+    devices = problem.chunking()[1] or jax.local_devices()
     if parts == 1:
         return loss_and_grad(problem, robot, base, theta, scenarios)
-    devices = jax.local_devices()
     pieces = [jax.device_put(s, devices[i % len(devices)]) for i, s in enumerate(_split(scenarios, parts))]
     thetas = [jax.device_put(theta, devices[i % len(devices)]) for i in range(parts)]
     results = [loss_and_grad(problem, robot, base, th, s) for th, s in zip(thetas, pieces)]
@@ -376,11 +440,13 @@ def split_loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict
 
 
 def split_population_loss(problem, robot, base, thetas: dict, scenarios: Scenario, parts: int) -> np.ndarray:
-    """:func:`population_loss` with the candidates cut into ``parts`` slices over the devices."""
+    """:func:`population_loss` with the candidates cut into ``parts`` slices over the devices
+    (the tier's: one device for C MuJoCo, whose callback then rolls the whole population out at
+    once on every core)."""
     n = jax.tree.leaves(thetas)[0].shape[0]
-    if parts == 1 or n % parts:
+    devices = problem.chunking()[1] or jax.local_devices()
+    if parts == 1 or n % parts or len(devices) == 1:
         return np.asarray(population_loss(problem, robot, base, thetas, scenarios))
-    devices = jax.local_devices()
     pieces = [jax.device_put(th, devices[i % len(devices)]) for i, th in enumerate(_split(thetas, parts))]
     batches = [jax.device_put(scenarios, devices[i % len(devices)]) for i in range(parts)]
     results = [population_loss(problem, robot, base, th, sc) for th, sc in zip(pieces, batches)]
@@ -406,7 +472,9 @@ def evaluate(problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, 
 
 def evaluate_with_metrics(problem: Problem, robot: Robot, gains: Gains, scenarios: Scenario, chunk_size: int = 256):
     """``(summary, metrics)``: :func:`evaluate`'s summary and every scenario's metrics (NumPy)."""
-    metrics, losses = map_chunks(_validation_fn(problem, scenarios.dt), scenarios, chunk_size, shared=(robot, gains))
+    size, devices = problem.chunking(chunk_size)
+    fn = _validation_fn(problem, scenarios.dt)
+    metrics, losses = map_chunks(fn, scenarios, size, shared=(robot, gains), devices=devices)
     summary = summarize(metrics, constraint_names(problem.exact_controller))
     summary["loss"] = float(np.mean(losses))
     return summary, metrics
@@ -530,16 +598,32 @@ def tune(
     robot = Robot() if robot is None else robot
     base = Gains() if base is None else base
     problem = Problem() if problem is None else problem
+    if config.method in GRADIENT_METHODS and problem.gradient_mode is None:
+        raise ValueError(
+            f"--method {config.method} differentiates the rollout and the {problem.tier} tier is not "
+            f"differentiable: {NOT_DIFFERENTIABLE}"
+        )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if train is None or val is None:
         train, val = scenario_sets(config, robot)
     theta = gains_to_theta(base, config.parameters)
+    if config.method in GRADIENT_METHODS and problem.tier == "mjx":
+        numbers = int(sum(np.size(v) for v in jax.tree.leaves(theta)))
+        per_call = config.batch_size // config.splits * numbers
+        if per_call > MJX_MAX_TANGENT_BATCH:
+            fits = max(1, MJX_MAX_TANGENT_BATCH // numbers) * config.splits
+            raise ValueError(
+                f"--batch-size {config.batch_size} with {numbers} tuned numbers on the mjx tier: each forward-mode "
+                f"gradient call would take {per_call} scenario-tangent pairs, above the {MJX_MAX_TANGENT_BATCH} MJX "
+                f"on CPU is run with (it stalled at 448); use --batch-size {fits} or fewer --parameters"
+            )
     rng = np.random.default_rng(config.seed)
     history: dict[str, Any] = {
         "config": config.to_dict(),
         "loss_config": dataclasses.asdict(problem.loss),
         "controller": controller_record(problem.exact_controller),
+        "tier": problem.tier,
         "initial_gains": base.to_dict(),
         "records": [],
         "best": None,
@@ -556,7 +640,8 @@ def tune(
         same_loss = _same_settings(
             saved["loss_config"], dataclasses.asdict(problem.loss), dataclasses.asdict(LossConfig())
         )
-        if not (same_config and same_loss):
+        same_tier = saved.get("tier", "kinematic") == problem.tier
+        if not (same_config and same_loss and same_tier):
             raise ValueError(
                 f"--resume: {checkpoint} belongs to a tuning run with another configuration; "
                 "rerun without --resume to start over"
@@ -597,6 +682,7 @@ def tune(
         snapshot = {
             "config": config.to_dict(),
             "loss_config": dataclasses.asdict(problem.loss),
+            "tier": problem.tier,
             "rng": rng,
             "history": history,
             "state": saved_state,
@@ -638,7 +724,8 @@ def held_out(
     problem: Problem | None = None,
     n_test: int = 2048,
 ) -> dict:
-    """Evaluate ``out/gains.json`` and the starting gains on a held-out set (exact metrics).
+    """Evaluate ``out/gains.json`` and the starting gains on a held-out set (exact metrics, on
+    ``problem``'s tier).
 
     The held-out scenarios are the next ``n_test`` of the seed's stream after the training and
     validation sets. Writes ``out/summary.json`` (tuned) and ``out/summary_defaults.json``.
@@ -655,7 +742,7 @@ def held_out(
         summary = evaluate(problem, robot, gains, test)
         summary.update(
             seed=config.seed,
-            tier="kinematic",
+            tier=problem.tier,
             controller=controller_record(problem.exact_controller),
             horizon=config.horizon,
             gains=gains.to_dict(),
@@ -664,6 +751,12 @@ def held_out(
         _write_json(out / file, summary)
         results[name] = summary
     return results
+
+
+def cma_popsize(parameters: tuple[str, ...]) -> int:
+    """CMA-ES's own default population, ``4 + 3 ln n``, for the ``n`` numbers of ``parameters``."""
+    scalars = sum(int(np.size(getattr(Gains(), p))) for p in check_parameters(tuple(parameters)))
+    return 4 + int(3 * math.log(scalars))
 
 
 def compare_methods(
@@ -698,8 +791,7 @@ def compare_methods(
     out.mkdir(parents=True, exist_ok=True)
     problem = Problem() if problem is None else problem
     if popsize is None:
-        scalars = sum(int(np.size(getattr(Gains(), p))) for p in check_parameters(tuple(parameters)))
-        popsize = 4 + int(3 * math.log(scalars))
+        popsize = cma_popsize(parameters)
     grad_rollouts = iterations * batch_size
     generations = max(1, round(budget_ratio * grad_rollouts / (batch_size * popsize)))
     common = dict(batch_size=batch_size, n_train=n_train, n_val=n_val, horizon=horizon, seed=seed, popsize=popsize)

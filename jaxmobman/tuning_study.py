@@ -43,6 +43,7 @@ from jaxmobman.tuning import (
     LossConfig,
     Problem,
     all_parameters,
+    cma_popsize,
     compare_methods,
     consecutive_sets,
     evaluate,
@@ -277,20 +278,14 @@ def format_study(study: dict) -> str:
 
 
 def evaluate_tier(problem: Problem, robot: Robot, gains: Gains, scenarios, tier: str) -> tuple[dict, Any]:
-    """``(summary, metrics)``: the exact metrics summary of ``gains`` on ``scenarios`` with
-    ``problem``'s controller on a tier, and each scenario's metrics (NumPy). ``"kinematic"`` also
-    gives the surrogate loss; ``"mujoco"`` runs on one JAX device, as the sweep runs it."""
-    from jaxmobman.closed_loop import map_chunks
-    from jaxmobman.controllers import constraint_names
-    from jaxmobman.metrics import summarize
+    """``(summary, metrics)``: the exact metrics summary and surrogate loss of ``gains`` on
+    ``scenarios`` with ``problem``'s controller on a tier (``"mujoco"`` on one JAX device, as the
+    sweep runs it), and each scenario's metrics (NumPy)."""
     from jaxmobman.plants import make_plant
-    from jaxmobman.sweep import metrics_function
 
-    if tier == "kinematic":
-        return evaluate_with_metrics(problem, robot, gains, scenarios)
-    fn = metrics_function(make_plant(tier, robot), problem.exact_controller, robot, gains, scenarios.dt)
-    metrics = map_chunks(fn, scenarios, 256, devices=jax.local_devices()[:1])
-    return summarize(metrics, constraint_names(problem.exact_controller)), metrics
+    if tier != problem.tier:
+        problem = dataclasses.replace(problem, plant=make_plant(tier, robot))
+    return evaluate_with_metrics(problem, robot, gains, scenarios)
 
 
 def _paired(a: np.ndarray, b: np.ndarray) -> dict:
@@ -318,18 +313,24 @@ def release_programs() -> None:
     jax.clear_caches()
 
 
-def _tune_one(folder, problem, robot, parameters, train, val, progress, log, **config) -> tuple[tuple, Gains]:
-    """One resumable gradient tuning run into ``folder``: ``(tuned fields, best gains)``."""
+def _tune_one(
+    folder, problem, robot, parameters, train, val, progress, log, method="grad", base=None, **config
+) -> tuple[tuple, Gains]:
+    """One resumable tuning run into ``folder`` (from ``base``, default the defaults):
+    ``(tuned fields, best gains)``. ``popsize=None``: CMA-ES's own default for the count of tuned
+    numbers."""
     from jaxmobman.tuning import TuneConfig, tune
 
     release_programs()
 
     names = all_parameters(problem, robot) if parameters == "all" else tuple(parameters)
+    if config.get("popsize", 8) is None:
+        config["popsize"] = cma_popsize(names)
     config = TuneConfig(
-        method="grad", n_train=train.batch_size, n_val=val.batch_size, horizon=train.horizon, parameters=names, **config
+        method=method, n_train=train.batch_size, n_val=val.batch_size, horizon=train.horizon, parameters=names, **config
     )
-    log(f"=== {len(names)} gains, {config.iterations} gradient steps -> {folder}")
-    tune(config, folder, problem=problem, train=train, val=val, progress=progress, log=log, resume=True)
+    log(f"=== {len(names)} gains, {config.iterations} {method} iterations on the {problem.tier} tier -> {folder}")
+    tune(config, folder, problem=problem, base=base, train=train, val=val, progress=progress, log=log, resume=True)
     return names, Gains.load(Path(folder) / "gains.json")
 
 
@@ -349,6 +350,10 @@ def tune_controllers(
     progress: bool = True,
     log: Callable[[str], None] = print,
     loss: LossConfig | None = None,
+    mujoco_iterations: int = 0,
+    mujoco_parameters: str | tuple[str, ...] = DEFAULT_PARAMETERS,
+    mujoco_sigma0: float = 0.1,
+    mujoco_w_saturation: float = 20.0,
 ) -> dict:
     """Tune every controller of the testbed by gradients on one scenario distribution and compare
     defaults and tuned gains on held-out scenarios of the kinematic tier (``n_test``) and of the
@@ -358,6 +363,14 @@ def tune_controllers(
     Each controller's run goes to ``out/<name>/`` (resumable: gains.json, history.json,
     checkpoint.pkl, then transfer.json); writes ``out/controllers.json`` and
     ``out/controllers.png``. Returns the table.
+
+    ``mujoco_iterations`` > 0 also tunes through the dynamics tier: CMA-ES on C MuJoCo rollouts
+    (its default population for the ``mujoco_parameters``, initial step ``mujoco_sigma0`` on the
+    log-gains; the loss with ``w_saturation = mujoco_w_saturation``), from the kinematic-tuned
+    gains, on the
+    same training and validation scenarios, into ``out/<name>/mujoco/``; its gains are evaluated
+    on the same C MuJoCo held-out scenarios (``mujoco_fine_tuned``, paired against the defaults
+    and against the kinematic-tuned gains).
     """
     from jaxmobman.plots import controllers_transfer_figure
 
@@ -374,8 +387,9 @@ def tune_controllers(
         names, tuned = _tune_one(out / name, problem, robot, parameters, train, val, progress, log, **run)
         entry = {"parameters": list(names)}
         keys = ("n", "success_rate", "success_ci95", "collision_rate", "tracking_failure_rate", "loss")
+        successes = {}
         for tier, scenarios in (("kinematic", test), ("mujoco", physical)):
-            success = {}
+            success = successes[tier] = {}
             for label, gains in (("defaults", Gains()), ("tuned", tuned)):
                 summary, metrics = evaluate_tier(problem, robot, gains, scenarios, tier)
                 success[label] = np.asarray(metrics.success, bool)
@@ -383,6 +397,30 @@ def tune_controllers(
                 lo, hi = summary["success_ci95"]
                 log(f"  {tier:<9} {label:<8} success {summary['success_rate']:.4f} [{lo:.4f}, {hi:.4f}]")
             entry[f"{tier}_paired"] = _paired(success["defaults"], success["tuned"])
+        if mujoco_iterations:
+            from jaxmobman.plants import make_plant
+
+            physical_problem = dataclasses.replace(
+                problem,
+                plant=make_plant("mujoco", robot),
+                loss=dataclasses.replace(loss, w_saturation=mujoco_w_saturation),
+            )
+            fine_names, fine = _tune_one(
+                out / name / "mujoco", physical_problem, robot, mujoco_parameters, train, val, progress, log,
+                method="cmaes", base=tuned, popsize=None, iterations=mujoco_iterations, batch_size=batch_size,
+                seed=seed, validate_every=max(1, validate_every // 2), sigma0=mujoco_sigma0,
+            )  # fmt: skip
+            summary, metrics = evaluate_tier(problem, robot, fine, physical, "mujoco")
+            fine_success = np.asarray(metrics.success, bool)
+            entry["mujoco_fine_tuned"] = {k: summary[k] for k in keys if k in summary}
+            entry["mujoco_fine_tuned"]["parameters"] = list(fine_names)
+            entry["mujoco_fine_tuned"]["iterations"] = mujoco_iterations
+            entry["mujoco_fine_tuned"]["sigma0"] = mujoco_sigma0
+            entry["mujoco_fine_tuned"]["w_saturation"] = mujoco_w_saturation
+            entry["mujoco_fine_paired"] = _paired(successes["mujoco"]["defaults"], fine_success)
+            entry["mujoco_fine_vs_tuned"] = _paired(successes["mujoco"]["tuned"], fine_success)
+            lo, hi = summary["success_ci95"]
+            log(f"  mujoco    fine     success {summary['success_rate']:.4f} [{lo:.4f}, {hi:.4f}]")
         _write(out / name / "transfer.json", entry)
         table[name] = entry
     result = {
@@ -392,6 +430,7 @@ def tune_controllers(
         "n_test": n_test,
         "n_mujoco": len(physical.q0),
         "loss": dataclasses.asdict(loss),
+        "mujoco_iterations": mujoco_iterations,
         "controllers": table,
     }
     _write(out / "controllers.json", result)
@@ -409,12 +448,21 @@ def format_controllers(result: dict) -> str:
     for name, e in result["controllers"].items():
         for tier in ("kinematic", "mujoco"):
             d, t, p = e[f"{tier}_defaults"], e[f"{tier}_tuned"], e[f"{tier}_paired"]
-            loss = f"{d['loss']:.4f} -> {t['loss']:.4f}" if "loss" in d else ""
+            loss = f"{d['loss']:.4f} -> {t['loss']:.4f}" if "loss" in d and "loss" in t else ""
             lines.append(
                 f"{name:<12}{tier:<11}"
                 f"{d['success_rate']:>10.4f} [{d['success_ci95'][0]:.4f}, {d['success_ci95'][1]:.4f}]"
                 f"{t['success_rate']:>10.4f} [{t['success_ci95'][0]:.4f}, {t['success_ci95'][1]:.4f}]{loss:>26}"
                 f"   only defaults {p['only_defaults']}, only tuned {p['only_tuned']}"
+            )
+        if "mujoco_fine_tuned" in e:
+            f, p, q = e["mujoco_fine_tuned"], e["mujoco_fine_paired"], e["mujoco_fine_vs_tuned"]
+            loss = f"{e['mujoco_defaults']['loss']:.4f} -> {f['loss']:.4f}" if "loss" in e["mujoco_defaults"] else ""
+            lines.append(
+                f"{'':<12}{'mujoco':<11}{'fine-tuned on C MuJoCo':>28}"
+                f"{f['success_rate']:>10.4f} [{f['success_ci95'][0]:.4f}, {f['success_ci95'][1]:.4f}]{loss:>26}"
+                f"   only defaults {p['only_defaults']}, only fine-tuned {p['only_tuned']}; "
+                f"vs kinematic-tuned: only kinematic-tuned {q['only_defaults']}, only fine-tuned {q['only_tuned']}"
             )
     return "\n".join(lines)
 

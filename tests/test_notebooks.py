@@ -41,6 +41,7 @@ SMALL = {
         "JAXMOBMAN_NB_BUDGETS": "2",
         "JAXMOBMAN_NB_CONTROLLERS": "paper,qp",
         "JAXMOBMAN_NB_N_MUJOCO": "4",
+        "JAXMOBMAN_NB_MUJOCO_ITERATIONS": "1",
         "JAXMOBMAN_NB_SPEED_WEIGHTS": "0.25,4",
     },
 }

@@ -84,3 +84,11 @@ def test_the_tolerance_hinge_is_the_relaxed_tracking_test(key):
     assert extra == pytest.approx(10.0 * hinge.mean(), rel=1e-3)  # off by default: the loss is unchanged
     with pytest.raises(ValueError, match="tracking_margin"):
         tu.LossConfig(tracking_margin=0.05)
+    # The saturation term counts the steps the plant reports at its torque limit.
+    saturated = np.zeros(one.saturated.shape, bool)
+    saturated[[3, 10, 11, 50]] = True
+    hit = one._replace(saturated=jnp.asarray(saturated))
+    counted = float(tu.scenario_loss(hit, tu.LossConfig(w_saturation=5.0), robot))
+    assert counted - float(tu.scenario_loss(hit, off, robot)) == pytest.approx(5.0 * 4 / 100, rel=1e-5)
+    with pytest.raises(ValueError, match="w_saturation"):
+        tu.LossConfig(w_saturation=-1.0)

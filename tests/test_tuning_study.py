@@ -73,6 +73,11 @@ def test_experiment_refuses_bad_flags():
     assert bad.returncode == 2 and "--seeds" in bad.stderr and "integers" in bad.stderr
     bad = subprocess.run([*script, "--sets", "W,gain_of_nothing"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "fields of Gains" in bad.stderr
+    script = [sys.executable, str(ROOT / "experiments" / "tune_controllers.py")]
+    bad = subprocess.run([*script, "--mujoco-iterations", "-1"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--mujoco-iterations = -1" in bad.stderr
+    bad = subprocess.run([*script, "--mujoco-parameters", "W,nothing"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--mujoco-parameters" in bad.stderr
 
 
 @pytest.mark.slow  # about two minutes: every method's programs compiled at a tiny size
@@ -102,6 +107,16 @@ def test_paired_counts_and_the_controllers_table():
     entry.update(kinematic_paired=paired, mujoco_paired=paired)
     text = format_controllers({"n_test": 5, "n_mujoco": 5, "controllers": {"qp": entry}})
     assert "only defaults 1, only tuned 2" in text and "1.0000 -> 1.0000" in text
+    assert "fine-tuned" not in text
+    entry.update(
+        mujoco_fine_tuned=dict(cell, success_rate=0.8, loss=0.5),
+        mujoco_fine_paired={"only_defaults": 0, "only_tuned": 1, "both": 3},
+        mujoco_fine_vs_tuned={"only_defaults": 2, "only_tuned": 3, "both": 1},
+    )
+    entry["mujoco_defaults"]["loss"] = 2.0
+    text = format_controllers({"n_test": 5, "n_mujoco": 5, "controllers": {"qp": entry}})
+    assert "fine-tuned on C MuJoCo    0.8000" in text and "2.0000 -> 0.5000" in text
+    assert "only defaults 0, only fine-tuned 1" in text and "only kinematic-tuned 2, only fine-tuned 3" in text
 
 
 @pytest.mark.slow  # about three minutes: two controllers tuned and evaluated on both tiers at a tiny size
@@ -109,6 +124,7 @@ def test_tune_controllers_runs_end_to_end(tmp_path):
     args = [sys.executable, str(ROOT / "experiments" / "tune_controllers.py"), "--out", str(tmp_path)]
     args += ["--controllers", "paper,qp", "--iterations", "2", "--batch-size", "4", "--n-train", "8", "--n-val", "8"]
     args += ["--n-test", "16", "--n-mujoco", "8", "--horizon", "60", "--validate-every", "1", "--no-progress"]
+    args += ["--mujoco-iterations", "1"]
     run = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     import json
@@ -117,6 +133,11 @@ def test_tune_controllers_runs_end_to_end(tmp_path):
     for name in ("paper", "qp"):
         entry = result["controllers"][name]
         assert entry["kinematic_defaults"]["n"] == 16 and entry["mujoco_tuned"]["n"] == 8
+        assert entry["mujoco_fine_tuned"]["n"] == 8 and "loss" in entry["mujoco_defaults"]
+        history = json.loads((tmp_path / name / "mujoco" / "history.json").read_text())
+        assert history["tier"] == "mujoco" and history["config"]["method"] == "cmaes"
+        # fine-tuning starts from the kinematic-tuned gains
+        assert history["initial_gains"] == json.loads((tmp_path / name / "gains.json").read_text())
         assert (tmp_path / name / "gains.json").exists()
     assert "qp_task_weight" in result["controllers"]["qp"]["parameters"]
     assert (tmp_path / "controllers.png").exists()

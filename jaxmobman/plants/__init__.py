@@ -26,6 +26,10 @@ TIERS = ("kinematic", "mjx", "mujoco")
 #: Most scenarios one MJX call takes per device (MJX on CPU stalled at 768 and more in one call).
 MJX_MAX_PER_DEVICE = 512
 
+#: Most scenario-tangent pairs one forward-mode MJX gradient takes per call: a minibatch slice
+#: times the tuned numbers (16 x 7 ran; 64 x 7 = 448 stalled, every worker idle).
+MJX_MAX_TANGENT_BATCH = 128
+
 _LAZY = {"MJXPlant": "jaxmobman.plants.mjx", "MujocoPlant": "jaxmobman.plants.mujoco"}
 
 
@@ -65,6 +69,7 @@ def check_robot(plant, robot: Robot) -> None:
 
 __all__ = [
     "MJX_MAX_PER_DEVICE",
+    "MJX_MAX_TANGENT_BATCH",
     "TIERS",
     "KinematicPlant",
     "MJXPlant",
