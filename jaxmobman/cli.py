@@ -228,6 +228,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tn.add_argument("--learning-rate", type=float, default=0.05, help="peak Adam step on log-gains (grad)")
     tn.add_argument("--popsize", type=_positive_int("--popsize"), default=8, help="candidates per generation")
+    tn.add_argument(
+        "--sigma0", type=float, default=0.3, help="initial CMA-ES step / random-search spread on the log-gains (0.3)"
+    )
+    tn.add_argument(
+        "--w-saturation",
+        type=float,
+        default=0.0,
+        help="weight of the torque-saturated fraction of steps in the loss (default 0; 20 with --tier mujoco keeps "
+        "CMA-ES from gains that run away there, see the README)",
+    )
     tn.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10, help="default 10")
     tn.add_argument(
         "--patience", type=int, default=0, help="validations without improvement before stopping (0: never)"
@@ -372,7 +382,11 @@ def _tune(parser, args) -> int:
             f"--method {args.method} with --tier {args.tier}: the {args.tier} tier is not differentiable; "
             f"{tuning.NOT_DIFFERENTIABLE}"
         )
-    problem = tuning.Problem(exact=_make_controller(parser, args), plant=make_plant(args.tier))
+    try:
+        loss = tuning.LossConfig(w_saturation=args.w_saturation)
+    except ValueError as exc:
+        parser.error(str(exc).replace("LossConfig.w_saturation", "--w-saturation"))
+    problem = tuning.Problem(exact=_make_controller(parser, args), plant=make_plant(args.tier), loss=loss)
     names = tuple(p.strip() for p in args.parameters.split(",") if p.strip())
     if names == ("all",):
         names = tuning.all_parameters(problem)
@@ -388,6 +402,7 @@ def _tune(parser, args) -> int:
             parameters=names,
             learning_rate=args.learning_rate,
             popsize=args.popsize,
+            sigma0=args.sigma0,
             validate_every=args.validate_every,
             patience=args.patience,
         )

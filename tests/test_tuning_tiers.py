@@ -75,19 +75,22 @@ def test_cmaes_tunes_on_the_c_mujoco_tier_and_evaluates_there(tmp_path, capsys):
     out = tmp_path / "mujoco"
     sizes = ["--n-train", "8", "--n-val", "4", "--n-test", "4", "--batch-size", "4", "--horizon", "60"]
     args = ["tune", "--tier", "mujoco", "--method", "cmaes", "--popsize", "3", "--iterations", "1"]
-    args += ["--validate-every", "1", "--no-progress", "--out", str(out), *sizes]
+    args += ["--sigma0", "0.1", "--w-saturation", "20", "--validate-every", "1", "--no-progress", "--out", str(out)]
+    args += sizes
     assert main(args) == 0
     assert "tier mujoco" in capsys.readouterr().out
     history = json.loads((out / "history.json").read_text())
     assert history["tier"] == "mujoco" and history["rollouts"] == 12  # 3 candidates x 4 scenarios
+    assert history["config"]["sigma0"] == 0.1 and history["loss_config"]["w_saturation"] == 20.0
     summary = json.loads((out / "summary_defaults.json").read_text())
     assert summary["tier"] == "mujoco"
     # The held-out figures are C MuJoCo's: evaluating the defaults on its scenarios (after the 8
     # training and 4 validation ones) on that tier gives them, and the kinematic tier does not.
     robot = jm.Robot()
     test = jm.random_scenarios(jax.random.key(0), 4, GeneratorConfig(horizon=60), robot, start=12)
-    physical = tu.evaluate(tu.Problem(plant=make_plant("mujoco", robot)), robot, jm.Gains(), test)
-    kinematic = tu.evaluate(tu.Problem(), robot, jm.Gains(), test)
+    loss = tu.LossConfig(w_saturation=20.0)
+    physical = tu.evaluate(tu.Problem(plant=make_plant("mujoco", robot), loss=loss), robot, jm.Gains(), test)
+    kinematic = tu.evaluate(tu.Problem(loss=loss), robot, jm.Gains(), test)
     assert summary["loss"] == pytest.approx(physical["loss"], rel=1e-6)
     assert summary["loss"] != pytest.approx(kinematic["loss"], rel=1e-3)
     # A checkpoint of one tier does not resume on another.
@@ -97,3 +100,6 @@ def test_cmaes_tunes_on_the_c_mujoco_tier_and_evaluates_there(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["tune", "--tier", "mujoco", "--out", str(tmp_path / "grad")])
     assert "--method grad with --tier mujoco" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["tune", "--w-saturation", "-1", "--out", str(tmp_path / "bad")])
+    assert "--w-saturation = -1.0" in capsys.readouterr().err
