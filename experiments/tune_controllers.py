@@ -25,13 +25,12 @@ With ``--pareto``, instead: each controller tuned once per weighting of the loss
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from jaxmobman.cli import _positive_int
+from jaxmobman.cli import _non_negative_float, _positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--mujoco-w-saturation",
-        type=float,
+        type=_non_negative_float("--mujoco-w-saturation"),
         default=20.0,
         help="weight of the torque-saturated fraction of steps in the loss there (default 20)",
     )
@@ -101,8 +100,6 @@ def main(argv: list[str] | None = None) -> int:
     mujoco_parameters = fields("--mujoco-parameters", args.mujoco_parameters)
     if args.mujoco_iterations < 0:
         parser.error(f"--mujoco-iterations = {args.mujoco_iterations}: expected an integer >= 0")
-    if not (math.isfinite(args.mujoco_w_saturation) and args.mujoco_w_saturation >= 0):
-        parser.error(f"--mujoco-w-saturation = {args.mujoco_w_saturation}: expected a finite number >= 0")
     if not (0 < args.mujoco_sigma < 10):
         parser.error(f"--mujoco-sigma = {args.mujoco_sigma}: expected a step in (0, 10) on the log-gains")
     try:

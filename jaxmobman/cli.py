@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -18,6 +19,21 @@ def _positive_int(name: str):
             raise argparse.ArgumentTypeError(f"{name} = {text!r}: expected an integer >= 1") from None
         if value < 1:
             raise argparse.ArgumentTypeError(f"{name} = {value}: expected an integer >= 1")
+        return value
+
+    return parse
+
+
+def _non_negative_float(name: str):
+    """An argparse type: a finite number >= 0, the error naming the flag ``name``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} = {text!r}: expected a finite number >= 0") from None
+        if not (math.isfinite(value) and value >= 0):
+            raise argparse.ArgumentTypeError(f"{name} = {value}: expected a finite number >= 0")
         return value
 
     return parse
@@ -154,7 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk-size",
         type=_positive_int("--chunk-size"),
         default=None,
-        help="scenarios per compiled batch (default 256 on CPU, 8192 per device on a GPU; memory grows with it)",
+        help="scenarios per compiled batch (default on CPU: 2,048,000 scenario-steps' worth within 256-1024, so 1024 "
+        "at the default horizon, and 256 on the dynamics tiers; 8192 per device on a GPU; never more than --n; "
+        "memory grows with it)",
     )
     sw.add_argument("--obstacles", type=int, default=12, help="obstacle slots per random field (default 12)")
     sw.add_argument(
@@ -233,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tn.add_argument(
         "--w-saturation",
-        type=float,
+        type=_non_negative_float("--w-saturation"),
         default=0.0,
         help="weight of the torque-saturated fraction of steps in the loss (default 0; 20 with --tier mujoco keeps "
         "CMA-ES from gains that run away there, see the README)",
@@ -241,6 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10, help="default 10")
     tn.add_argument(
         "--patience", type=int, default=0, help="validations without improvement before stopping (0: never)"
+    )
+    tn.add_argument(
+        "--backtrack",
+        action="store_true",
+        help="grad: after a validation worse than the best, go back to the best gains with half the step",
     )
     tn.add_argument(
         "--tier",
@@ -405,6 +428,7 @@ def _tune(parser, args) -> int:
             sigma0=args.sigma0,
             validate_every=args.validate_every,
             patience=args.patience,
+            backtrack=args.backtrack,
         )
     except ValueError as exc:
         parser.error(str(exc).replace("TuneConfig.", "--").replace("_", "-"))
@@ -536,7 +560,7 @@ def _sweep(parser, args) -> int:
     from jaxmobman.sweep import SweepConfig, format_summary, run_sweep
 
     if args.chunk_size is None:
-        args.chunk_size = default_chunk_size()
+        args.chunk_size = default_chunk_size(scenarios.horizon if scenarios else generator.horizon, n, args.tier)
     config = SweepConfig(
         n=n,
         seed=args.seed,

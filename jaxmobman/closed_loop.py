@@ -165,20 +165,37 @@ def scenario_sharding() -> NamedSharding | None:
     return NamedSharding(mesh, PartitionSpec("scenario"))
 
 
-#: Scenarios per chunk when none is given, by JAX backend: on CPU a chunk a few hundred scenarios
-#: wide keeps each kernel's working set in cache; an accelerator needs thousands of scenarios per
-#: device to be kept busy (the chunk is split over the devices, and results do not depend on it).
+#: Scenarios per chunk when none is given, by JAX backend, for a sweep of unknown horizon: on CPU a
+#: chunk a few hundred scenarios wide keeps each kernel's working set in cache; an accelerator
+#: needs thousands of scenarios per device to be kept busy (the chunk is split over the devices,
+#: and results do not depend on it).
 DEFAULT_CHUNK = {"cpu": 256}
+#: On CPU, scenario-steps per chunk when the horizon is known (1024 scenarios of 2000 steps): the
+#: chunk is as wide as that allows within :data:`CPU_CHUNK_RANGE`, so short and default horizons
+#: get the wider chunks that run faster (the README's performance section) and long ones keep the
+#: memory of a chunk's trajectories bounded.
+CPU_CHUNK_STEPS = 1024 * 2000
+#: Narrowest and widest default chunk on CPU.
+CPU_CHUNK_RANGE = (256, 1024)
 #: Scenarios per device of a chunk on an accelerator (GPU, TPU).
 ACCELERATOR_CHUNK_PER_DEVICE = 8192
 
 
-def default_chunk_size() -> int:
-    """The chunk size a sweep uses when none is given (:data:`DEFAULT_CHUNK`)."""
+def default_chunk_size(horizon: int | None = None, n: int | None = None, tier: str = "kinematic") -> int:
+    """The chunk size a sweep uses when none is given: :data:`DEFAULT_CHUNK`, or on CPU for the
+    kinematic tier with a known ``horizon``, :data:`CPU_CHUNK_STEPS` over it within
+    :data:`CPU_CHUNK_RANGE` (the dynamics tiers keep :data:`DEFAULT_CHUNK`: MJX was no faster in
+    wider chunks); never more than the ``n`` scenarios of the sweep (rounded up to the devices),
+    which would only be padding."""
     backend = jax.default_backend()
-    if backend in DEFAULT_CHUNK:
-        return DEFAULT_CHUNK[backend]
-    return ACCELERATOR_CHUNK_PER_DEVICE * jax.local_device_count()
+    if backend == "cpu" and horizon is not None and tier == "kinematic":
+        lo, hi = CPU_CHUNK_RANGE
+        size = min(max(CPU_CHUNK_STEPS // horizon, lo), hi)
+    elif backend in DEFAULT_CHUNK:
+        size = DEFAULT_CHUNK[backend]
+    else:
+        size = ACCELERATOR_CHUNK_PER_DEVICE * jax.local_device_count()
+    return size if n is None else min(size, _round_chunk(n))
 
 
 def iter_chunks(n: int, chunk_size: int) -> Iterator[tuple[int, int]]:

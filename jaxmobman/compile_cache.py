@@ -15,11 +15,16 @@ The command line takes ``--compile-cache DIR`` and ``--no-compile-cache`` on eve
 Several processes may share one folder: with a size limit (:data:`MAX_BYTES`, least recently used
 entries evicted) JAX serialises every read and write of it through a file lock (``filelock``),
 so no process reads an entry another is still writing. Deleting the folder is always safe.
+
+A folder JAX filled without a size limit (``JAX_COMPILATION_CACHE_DIR`` used elsewhere) holds its
+programs without the access-time files the limit's eviction reads; JAX would then fail every
+write to it. :func:`enable` gives such entries an access time first.
 """
 
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 #: The cache's size limit [bytes]; beyond, the least recently used programs are evicted.
@@ -66,12 +71,25 @@ def enable(folder: str | Path | None = None) -> Path | None:
         probe.unlink()
     except OSError:
         return None
+    _add_access_times(folder)
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # every program, even quick ones
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)  # eviction on: reads and writes locked
     return folder
+
+
+def _add_access_times(folder: Path) -> None:
+    """Give every entry of ``folder`` without one an access time (now), in JAX's format (the
+    nanoseconds as 8 little-endian bytes in ``KEY-atime`` beside ``KEY-cache``)."""
+    for entry in folder.glob("*-cache"):
+        atime = entry.with_name(entry.name.removesuffix("-cache") + "-atime")
+        if not atime.exists():
+            try:
+                atime.write_bytes(time.time_ns().to_bytes(8, "little"))
+            except OSError:
+                pass  # another process's eviction may have removed the entry meanwhile
 
 
 def disable() -> None:

@@ -503,6 +503,9 @@ class TuneConfig:
       sigma0: initial CMA-ES step / random-search spread, on the log-parameters.
       validate_every: iterations between exact validations (and file writes).
       patience: validations without improvement before early stopping (0: never stop early).
+      backtrack: (grad) at a validation that does not improve on the best, go back to the best
+        gains so far, restart Adam (and its warm-up) there and halve its steps (off by default;
+        measured in the README's tuning study).
       splits: each minibatch gradient (and each population) is computed in this many equal
         slices spread over the local devices; a fixed count keeps results independent of the
         number of devices.
@@ -523,6 +526,7 @@ class TuneConfig:
     validate_every: int = 10
     patience: int = 0
     splits: int = 2
+    backtrack: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -539,6 +543,8 @@ class TuneConfig:
             )
         if not (isinstance(self.patience, int) and self.patience >= 0):
             raise ValueError(f"TuneConfig.patience = {self.patience!r}: expected an integer >= 0")
+        if not isinstance(self.backtrack, bool):
+            raise ValueError(f"TuneConfig.backtrack = {self.backtrack!r}: expected True or False")
         for name in ("learning_rate", "clip_norm", "sigma0"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -609,7 +615,7 @@ def tune(
         train, val = scenario_sets(config, robot)
     theta = gains_to_theta(base, config.parameters)
     if config.method in GRADIENT_METHODS and problem.tier == "mjx":
-        numbers = int(sum(np.size(v) for v in jax.tree.leaves(theta)))
+        numbers = tuned_numbers(config.parameters)
         per_call = config.batch_size // config.splits * numbers
         if per_call > MJX_MAX_TANGENT_BATCH:
             fits = max(1, MJX_MAX_TANGENT_BATCH // numbers) * config.splits
@@ -650,7 +656,9 @@ def tune(
         state.update(saved["state"], t0=time.perf_counter())
         log(f"resuming {config.method} tuning at iteration {loop['it']} of {config.iterations}")
 
-    def validate(iteration: int, theta_now: dict, train_loss: float | None) -> bool:
+    def validate(iteration: int, theta_now: dict, train_loss: float | None, adjust=None) -> bool:
+        """Validate ``theta_now``, record it and checkpoint the run; ``adjust(improved)`` may
+        change the loop's state first (so a resumed run continues from what was saved)."""
         gains = theta_to_gains(base, theta_now)
         summary = evaluate(problem, robot, gains, val)
         record = {
@@ -675,6 +683,8 @@ def tune(
             _write_gains(out / "gains.json", gains)
         else:
             state["stale"] += 1
+        if adjust is not None:
+            adjust(improved)
         _write_json(out / "history.json", history)
         loop["it"] = iteration
         saved_state = dict(state, elapsed=state["elapsed"] + time.perf_counter() - state["t0"])
@@ -753,10 +763,14 @@ def held_out(
     return results
 
 
+def tuned_numbers(parameters: tuple[str, ...]) -> int:
+    """How many numbers tuning ``parameters`` moves (a vector gain counts its entries)."""
+    return sum(int(np.size(getattr(Gains(), p))) for p in check_parameters(tuple(parameters)))
+
+
 def cma_popsize(parameters: tuple[str, ...]) -> int:
     """CMA-ES's own default population, ``4 + 3 ln n``, for the ``n`` numbers of ``parameters``."""
-    scalars = sum(int(np.size(getattr(Gains(), p))) for p in check_parameters(tuple(parameters)))
-    return 4 + int(3 * math.log(scalars))
+    return 4 + int(3 * math.log(tuned_numbers(parameters)))
 
 
 def compare_methods(
@@ -886,10 +900,22 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
     theta = loop.get("theta", theta)
     opt_state = loop.get("opt_state") or optimizer.init(theta)
 
+    loop.setdefault("step_scale", 1.0)
+    loop.setdefault("best_theta", theta)
+
     @jax.jit
-    def apply(theta, opt_state, grad):
+    def apply(theta, opt_state, grad, scale):
         updates, opt_state = optimizer.update(grad, opt_state, theta)
-        return optax.apply_updates(theta, updates), opt_state
+        return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, updates)), opt_state
+
+    def backtrack(improved: bool) -> None:
+        # Keep the best gains; past a worse validation, resume from them with Adam restarted and
+        # half the step (config.backtrack).
+        if improved:
+            loop["best_theta"] = loop["theta"]
+        elif config.backtrack:
+            loop.update(theta=loop["best_theta"], opt_state=optimizer.init(loop["best_theta"]))
+            loop["step_scale"] *= 0.5
 
     for it in range(loop["it"] + 1, config.iterations + 1):
         batch = _minibatch(train, rng, config.batch_size)
@@ -897,7 +923,7 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
         state["rollouts"] += config.batch_size
         finite = bool(jnp.isfinite(loss)) and all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grad))
         if finite:
-            theta, opt_state = apply(theta, opt_state, grad)
+            theta, opt_state = apply(theta, opt_state, grad, loop["step_scale"])
         else:
             history["skipped_steps"] += 1
             warnings.warn(f"tuning step {it}: non-finite loss or gradient; step skipped", RuntimeWarning, stacklevel=2)
@@ -906,7 +932,9 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
             bar.update(1)
         if it % config.validate_every == 0 or it == config.iterations:
             loop.update(theta=theta, opt_state=opt_state)
-            if validate(it, theta, float(loss)):
+            stop = validate(it, theta, float(loss), adjust=backtrack)
+            theta, opt_state = loop["theta"], loop["opt_state"]
+            if stop:
                 return True
     return False
 

@@ -47,3 +47,15 @@ def test_a_folder_that_cannot_be_written_is_refused(tmp_path):
     bad = start([*SWEEP, "--out", str(tmp_path / "c"), "--compile-cache", str(blocked)])
     rc, out = finish(bad)
     assert rc == 2 and "--compile-cache" in out and not (tmp_path / "c" / "summary.json").exists()
+
+
+def test_a_folder_filled_without_a_size_limit_is_used(tmp_path):
+    # JAX without a size limit writes programs without access-time files; with the limit its
+    # eviction reads them and, missing, failed every write: nothing was ever cached there.
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "jit_other-0123-cache").write_bytes(b"a program compiled elsewhere")
+    rc, out = finish(start([*SWEEP, "--out", str(tmp_path / "run"), "--compile-cache", str(cache)]))
+    assert rc == 0, out
+    assert "Error writing persistent compilation cache" not in out
+    assert len(_entries(cache)) > 1 and (cache / "jit_other-0123-atime").exists()

@@ -217,11 +217,44 @@ def test_smoothed_gradient_estimates_the_gradient():
     assert g[0] == pytest.approx(1 / (0.1 * np.sqrt(2 * np.pi)), rel=0.05)  # the step's smoothed slope
 
 
-@pytest.mark.parametrize("method", ["grad", "smoothed", pytest.param("cmaes", marks=pytest.mark.slow)])
-def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method):
+def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
+    # A step far too long makes validations worse; each worse one sends the run back to the best
+    # gains so far and halves the step. Sizes of the tests around, so programs are shared.
+    config = tu.TuneConfig(
+        method="grad",
+        iterations=6,
+        batch_size=4,
+        n_train=8,
+        n_val=8,
+        horizon=100,
+        validate_every=2,
+        popsize=4,
+        parameters=tu.all_parameters(),
+        learning_rate=3.0,
+        backtrack=True,
+    )
+    history = tu.tune(config, tmp_path, progress=False)
+    losses = [r["val_loss"] for r in history["records"]]
+    worse = sum(loss >= min(losses[:i]) for i, loss in enumerate(losses) if i > 0)
+    assert worse >= 1, losses
+    loop = pickle.loads((tmp_path / "checkpoint.pkl").read_bytes())["loop"]
+    assert loop["step_scale"] == 0.5**worse
+    best = tu.gains_to_theta(tu.Gains.load(tmp_path / "gains.json"), config.parameters)
+    if losses[-1] >= min(losses[:-1]):  # the run ended on a worse validation: it is back at the best
+        for name in config.parameters:
+            np.testing.assert_allclose(np.asarray(loop["theta"][name]), np.asarray(best[name]), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "method, backtrack",
+    [("grad", False), ("grad", True), ("smoothed", False), pytest.param("cmaes", False, marks=pytest.mark.slow)],
+)
+def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method, backtrack):
     # The sizes and parameters of the CLI test above, so the programs are compiled once for both.
     config = tu.TuneConfig(
         method=method,
+        backtrack=backtrack,
+        learning_rate=3.0 if backtrack else 0.05,  # long steps, so that the run backtracks
         iterations=6,
         batch_size=4,
         n_train=8,

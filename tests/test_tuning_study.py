@@ -78,6 +78,8 @@ def test_experiment_refuses_bad_flags():
     assert bad.returncode == 2 and "--mujoco-iterations = -1" in bad.stderr
     bad = subprocess.run([*script, "--mujoco-parameters", "W,nothing"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "--mujoco-parameters" in bad.stderr
+    bad = subprocess.run([*script, "--mujoco-w-saturation", "nan"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--mujoco-w-saturation = nan: expected a finite number >= 0" in bad.stderr
 
 
 @pytest.mark.slow  # about two minutes: every method's programs compiled at a tiny size

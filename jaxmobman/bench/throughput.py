@@ -3,7 +3,7 @@
 Run with ``jaxmobman bench [--out FILE]`` (or ``python benchmarks/throughput.py``). In one process:
 
 1. jaxmobman's sweep path (rollout of the full controller and kinematic plant, then the metrics) at
-   N = 4096, T = 2000, float32, in chunks of 256 sharded over every JAX device, and again on one
+   N = 4096, T = 2000, float32, in the chunks a sweep takes (1024 there) over every JAX device, and again on one
    device; compilation is timed apart (``jit(...).lower(...).compile()``);
 2. the same controller in vectorised NumPy (``numpy_controller.py``), scalar-unrolled and in the
    plain per-scenario matrix form, at the same N;
@@ -176,7 +176,7 @@ def measure_memory(n: int, horizon: int) -> dict:
 def run(
     n: int = 4096,
     horizon: int = 2000,
-    chunk: int = 256,
+    chunk: int | None = None,
     numpy_horizon: int = 400,
     loop_steps: int = 300,
     memory_n: int = 16384,
@@ -185,8 +185,11 @@ def run(
     log=print,
     quick: bool = False,
 ) -> dict:
-    log(f"jaxmobman bench: N = {n}, T = {horizon}, float32, chunks of {chunk}")
     import jaxmobman as jm
+    from jaxmobman.closed_loop import default_chunk_size
+
+    chunk = default_chunk_size(horizon, n) if chunk is None else chunk  # the chunk a sweep takes
+    log(f"jaxmobman bench: N = {n}, T = {horizon}, float32, chunks of {chunk}")
 
     jax_result = measure_jax(n, horizon, chunk, repeats, one_device=not quick)
     log(f"  JAX done ({jax_result['devices']} devices)")
