@@ -217,7 +217,7 @@ def pad_batch(tree: Any, size: int) -> Any:
     return jax.tree_util.tree_map(pad, tree)
 
 
-def chunk_runner(fn: Callable, chunk_size: int, devices: list | None = None) -> Callable:
+def chunk_runner(fn: Callable, chunk_size: int, devices: list | None = None, program: tuple | None = None) -> Callable:
     """Jit ``vmap(fn)`` for batches of exactly ``chunk_size`` scenarios, split over the local devices.
 
     ``fn(scenario, *shared) -> pytree`` is a single-scenario function; the returned
@@ -234,13 +234,30 @@ def chunk_runner(fn: Callable, chunk_size: int, devices: list | None = None) -> 
     in the last bit now and then, which a closed loop can amplify). Every chunk has the same
     shape, so it compiles once per device. ``devices`` restricts the run to some devices (the C
     MuJoCo tier uses one: its physics threads take the cores).
+
+    ``program = (name, static, out_tree)`` keeps the traced program in the program cache
+    (:func:`jaxmobman.program_cache.load_or_export`): ``static`` is everything ``fn`` depends on
+    besides its arguments, ``out_tree`` the structure of its result.
     """
     devices = jax.local_devices() if devices is None else list(devices)
     compiled: list[bool] = []
+    loaded: list[Callable] = []
+
+    def program_for(example: tuple) -> Callable:
+        if not loaded:
+            batched = _batched(fn, len(example) - 1)
+            if program is None:
+                loaded.append(batched)
+            else:
+                from jaxmobman import program_cache
+
+                name, static, out_tree = program
+                loaded.append(program_cache.load_or_export(name, static, batched, example, out_tree))
+        return loaded[0]
 
     def run(chunk: Scenario, *shared):
-        batched = _batched(fn, len(shared))
         if len(devices) == 1:
+            batched = program_for((chunk, *shared))
             return jax.tree_util.tree_map(np.asarray, batched(chunk, *shared))
         n = chunk.batch_size
         if n % len(devices):
@@ -252,6 +269,7 @@ def chunk_runner(fn: Callable, chunk_size: int, devices: list | None = None) -> 
             (jax.device_put(chunk[i * step : (i + 1) * step], d), *jax.device_put(shared, d))
             for i, d in enumerate(devices)
         ]
+        batched = program_for(pieces[0])
         if not compiled:  # the first call compiles once per device: do it in parallel
             with ThreadPoolExecutor(len(devices)) as pool:
                 parts = list(pool.map(lambda args: batched(*args), pieces))

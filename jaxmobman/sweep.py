@@ -192,7 +192,10 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
 
     dt = scenarios.dt if scenarios is not None else config.generator.dt
     horizon = scenarios.horizon if scenarios is not None else config.generator.horizon
-    run = chunk_runner(sweep_function(plant, controller, dt), size, devices)
+    # The traced chunk program is kept in the program cache (not the C MuJoCo tier's: host callbacks).
+    metrics_tree = jax.tree.structure(Metrics(*([0] * len(Metrics._fields))))
+    program = None if config.tier == "mujoco" else ("sweep", (plant, controller, dt), metrics_tree)
+    run = chunk_runner(sweep_function(plant, controller, dt), size, devices, program=program)
     key = jax.random.key(config.seed)
     spans = list(iter_chunks(config.n, size))
     collective = collective and count > 1

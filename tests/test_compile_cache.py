@@ -59,3 +59,57 @@ def test_a_folder_filled_without_a_size_limit_is_used(tmp_path):
     assert rc == 0, out
     assert "Error writing persistent compilation cache" not in out
     assert len(_entries(cache)) > 1 and (cache / "jit_other-0123-atime").exists()
+
+
+def test_a_traced_program_is_kept_and_loaded_without_tracing_again(tmp_path, monkeypatch):
+    import jax
+
+    import jaxmobman as jm
+    from jaxmobman import program_cache
+    from jaxmobman.closed_loop import _batched
+    from jaxmobman.metrics import Metrics
+    from jaxmobman.sweep import sweep_function
+
+    monkeypatch.setattr(program_cache, "folder", lambda: tmp_path / program_cache.FOLDER)
+    robot, gains, config = jm.Robot(), jm.Gains(), jm.GeneratorConfig(horizon=30)
+    static = (jm.KinematicPlant(), jm.PaperController(), config.dt)
+    args = (jm.random_scenarios(jax.random.key(3), 4, config, robot), robot, gains)
+    fn = _batched(sweep_function(*static), 2)
+    tree = jax.tree.structure(Metrics(*([0] * len(Metrics._fields))))
+    first = program_cache.load_or_export("sweep", static, fn, args, tree)(*args)
+    (entry,) = (tmp_path / program_cache.FOLDER).iterdir()
+
+    real_export, exports = jax.export.export, []
+
+    def counted(*a, **k):
+        exports.append(1)
+        return real_export(*a, **k)
+
+    monkeypatch.setattr(jax.export, "export", counted)
+    again = program_cache.load_or_export("sweep", static, fn, args, tree)(*args)
+    assert exports == []  # loaded, not traced
+    for a, b, c in zip(jax.tree.leaves(first), jax.tree.leaves(again), jax.tree.leaves(fn(*args))):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)  # the same bits as the program traced in this process
+    # Another configuration is another entry; an entry cut short is written again.
+    other = (jm.KinematicPlant(substeps=4), *static[1:])
+    assert program_cache.key("sweep", other, args) != program_cache.key("sweep", static, args)
+    entry.write_bytes(entry.read_bytes()[:100])
+    mended = program_cache.load_or_export("sweep", static, fn, args, tree)(*args)
+    assert exports == [1]
+    np.testing.assert_array_equal(jax.tree.leaves(mended)[0], jax.tree.leaves(first)[0])
+    assert entry.stat().st_size > 100
+
+
+def test_a_configuration_is_described_exactly_or_not_at_all():
+    import jaxmobman as jm
+    from jaxmobman.program_cache import describe
+
+    assert describe(jm.Robot()) == describe(jm.Robot())
+    nudged = jm.Robot(link_lengths=(0.5, 0.4 + 1e-7))  # beyond what an array's repr prints
+    assert describe(nudged) != describe(jm.Robot())
+
+    class Foreign:  # a type of another module: its code is not in the key
+        pass
+
+    assert describe((jm.PaperController(), Foreign())) is None

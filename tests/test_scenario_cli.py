@@ -191,8 +191,8 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
     real_runner = sweep.chunk_runner
     calls = []
 
-    def interrupted_runner(fn, size, devices=None):
-        run = real_runner(fn, size, devices)
+    def interrupted_runner(fn, size, devices=None, program=None):
+        run = real_runner(fn, size, devices, program)
 
         def wrapped(chunk, *shared):
             calls.append(1)
@@ -210,8 +210,8 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
 
     counted = []
 
-    def counting_runner(fn, size, devices=None):
-        run = real_runner(fn, size, devices)
+    def counting_runner(fn, size, devices=None, program=None):
+        run = real_runner(fn, size, devices, program)
 
         def wrapped(chunk, *shared):
             counted.append(1)
