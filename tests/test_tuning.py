@@ -217,22 +217,16 @@ def test_smoothed_gradient_estimates_the_gradient():
     assert g[0] == pytest.approx(1 / (0.1 * np.sqrt(2 * np.pi)), rel=0.05)  # the step's smoothed slope
 
 
+def _small_config(**changes) -> tu.TuneConfig:
+    """The tuning tests' sizes (those of the CLI test above, so programs are compiled once)."""
+    sizes = dict(iterations=6, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=2, popsize=4)
+    return tu.TuneConfig(**sizes, parameters=tu.all_parameters(), **changes)
+
+
 def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
     # A step far too long makes validations worse; each worse one sends the run back to the best
     # gains so far and halves the step. Sizes of the tests around, so programs are shared.
-    config = tu.TuneConfig(
-        method="grad",
-        iterations=6,
-        batch_size=4,
-        n_train=8,
-        n_val=8,
-        horizon=100,
-        validate_every=2,
-        popsize=4,
-        parameters=tu.all_parameters(),
-        learning_rate=3.0,
-        backtrack=True,
-    )
+    config = _small_config(method="grad", learning_rate=3.0, backtrack=True)
     history = tu.tune(config, tmp_path, progress=False)
     losses = [r["val_loss"] for r in history["records"]]
     worse = sum(loss >= min(losses[:i]) for i, loss in enumerate(losses) if i > 0)
@@ -251,19 +245,8 @@ def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
 )
 def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method, backtrack):
     # The sizes and parameters of the CLI test above, so the programs are compiled once for both.
-    config = tu.TuneConfig(
-        method=method,
-        backtrack=backtrack,
-        learning_rate=3.0 if backtrack else 0.05,  # long steps, so that the run backtracks
-        iterations=6,
-        batch_size=4,
-        n_train=8,
-        n_val=8,
-        horizon=100,
-        validate_every=2,
-        popsize=4,
-        parameters=tu.all_parameters(),
-    )
+    # Long steps with backtracking, so that the run backtracks.
+    config = _small_config(method=method, backtrack=backtrack, learning_rate=3.0 if backtrack else 0.05)
     whole = tu.tune(config, tmp_path / "whole", progress=False)
     calls = {"n": 0}
     real = tu.split_loss_and_grad if method == "grad" else tu.split_population_loss
