@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from jaxmobman.cli import _non_negative_float, _positive_int
+from jaxmobman.cli import _checked, _non_negative_float, _positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,11 +51,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
-        "--w-tolerance", type=float, default=0.0, help="weight of the loss's 5 cm tracking-tolerance hinge (default 0)"
+        "--w-tolerance",
+        type=_non_negative_float("--w-tolerance"),
+        default=0.0,
+        help="weight of the loss's 5 cm tracking-tolerance hinge (default 0)",
     )
     parser.add_argument(
         "--mujoco-iterations",
-        type=int,
+        type=_checked("--mujoco-iterations", int, lambda v: v >= 0, "an integer >= 0"),
         default=0,
         help="then CMA-ES generations on C MuJoCo rollouts from the kinematic-tuned gains (default 0: none)",
     )
@@ -63,7 +66,10 @@ def main(argv: list[str] | None = None) -> int:
         "--mujoco-parameters", default="W,K,alpha_max", help="fields tuned on C MuJoCo (default W,K,alpha_max)"
     )
     parser.add_argument(
-        "--mujoco-sigma", type=float, default=0.1, help="CMA-ES's initial step on the log-gains there (default 0.1)"
+        "--mujoco-sigma",
+        type=_checked("--mujoco-sigma", float, lambda v: 0 < v < 10, "a step in (0, 10) on the log-gains"),
+        default=0.1,
+        help="CMA-ES's initial step on the log-gains there (default 0.1)",
     )
     parser.add_argument(
         "--mujoco-w-saturation",
@@ -98,18 +104,11 @@ def main(argv: list[str] | None = None) -> int:
 
     parameters = args.parameters if args.parameters == "all" else fields("--parameters", args.parameters)
     mujoco_parameters = fields("--mujoco-parameters", args.mujoco_parameters)
-    if args.mujoco_iterations < 0:
-        parser.error(f"--mujoco-iterations = {args.mujoco_iterations}: expected an integer >= 0")
-    if not (0 < args.mujoco_sigma < 10):
-        parser.error(f"--mujoco-sigma = {args.mujoco_sigma}: expected a step in (0, 10) on the log-gains")
     try:
         generator = GeneratorConfig(horizon=args.horizon, layout=args.layout, aggressiveness=args.aggressiveness)
     except ValueError as exc:
         parser.error(str(exc))
-    try:
-        loss = tuning.LossConfig(w_tolerance=args.w_tolerance)
-    except ValueError as exc:
-        parser.error(str(exc).replace("LossConfig.w_tolerance", "--w-tolerance"))
+    loss = tuning.LossConfig(w_tolerance=args.w_tolerance)  # checked by its argparse type
     common = dict(
         controllers=names,
         generator=generator,

@@ -11,32 +11,28 @@ import tempfile
 from pathlib import Path
 
 
-def _positive_int(name: str):
-    def parse(text: str) -> int:
+def _checked(name: str, convert, ok, expected: str):
+    """An argparse type: ``convert(text)`` that ``ok`` accepts, the error naming the flag ``name``
+    and what was ``expected``."""
+
+    def parse(text: str):
         try:
-            value = int(text)
+            value = convert(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r}: expected an integer >= 1") from None
-        if value < 1:
-            raise argparse.ArgumentTypeError(f"{name} = {value}: expected an integer >= 1")
+            raise argparse.ArgumentTypeError(f"{name} = {text!r}: expected {expected}") from None
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"{name} = {value}: expected {expected}")
         return value
 
     return parse
+
+
+def _positive_int(name: str):
+    return _checked(name, int, lambda v: v >= 1, "an integer >= 1")
 
 
 def _non_negative_float(name: str):
-    """An argparse type: a finite number >= 0, the error naming the flag ``name``."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r}: expected a finite number >= 0") from None
-        if not (math.isfinite(value) and value >= 0):
-            raise argparse.ArgumentTypeError(f"{name} = {value}: expected a finite number >= 0")
-        return value
-
-    return parse
+    return _checked(name, float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 
 
 def _part(text: str) -> tuple[int, int]:
@@ -405,10 +401,7 @@ def _tune(parser, args) -> int:
             f"--method {args.method} with --tier {args.tier}: the {args.tier} tier is not differentiable; "
             f"{tuning.NOT_DIFFERENTIABLE}"
         )
-    try:
-        loss = tuning.LossConfig(w_saturation=args.w_saturation)
-    except ValueError as exc:
-        parser.error(str(exc).replace("LossConfig.w_saturation", "--w-saturation"))
+    loss = tuning.LossConfig(w_saturation=args.w_saturation)  # checked by its argparse type
     problem = tuning.Problem(exact=_make_controller(parser, args), plant=make_plant(args.tier), loss=loss)
     names = tuple(p.strip() for p in args.parameters.split(",") if p.strip())
     if names == ("all",):
