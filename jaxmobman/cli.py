@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import math
 import os
@@ -166,9 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk-size",
         type=_positive_int("--chunk-size"),
         default=None,
-        help="scenarios per compiled batch (default on CPU: 2,048,000 scenario-steps' worth within 256-1024, so 1024 "
-        "at the default horizon, and 256 on the dynamics tiers; 8192 per device on a GPU; never more than --n; "
-        "memory grows with it)",
+        help="scenarios per compiled batch (default on CPU: 1024 on the kinematic tier, whatever the horizon, as "
+        "a sweep keeps no trajectories; 256 on the dynamics tiers; 8192 per device on a GPU; never more than --n)",
     )
     sw.add_argument("--obstacles", type=int, default=12, help="obstacle slots per random field (default 12)")
     sw.add_argument(
@@ -553,7 +553,7 @@ def _sweep(parser, args) -> int:
     from jaxmobman.sweep import SweepConfig, format_summary, run_sweep
 
     if args.chunk_size is None:
-        args.chunk_size = default_chunk_size(scenarios.horizon if scenarios else generator.horizon, n, args.tier)
+        args.chunk_size = default_chunk_size(n, args.tier)
     config = SweepConfig(
         n=n,
         seed=args.seed,
@@ -685,6 +685,24 @@ def _reproduce(parser, args) -> int:
     return 0
 
 
+def entry() -> None:
+    """The ``jaxmobman`` command: :func:`main`, then a quick exit.
+
+    Once ``main`` returns, the exit handlers run (JAX's own, the temporary folders', logging's),
+    the output is flushed, and the process ends with ``os._exit``: it skips the interpreter's
+    teardown, in which jaxlib takes about 0.2 s on this machine to shut its runtime down (a
+    trivial JAX script spends 0.22 s after its last exit handler). Every result is written and
+    closed by then (atomically, in ``main``). An exception or an argument error exits the usual way.
+    """
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code if isinstance(code, int) else 0)
+
+
 if __name__ == "__main__":
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
-    sys.exit(main())
+    entry()

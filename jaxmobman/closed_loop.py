@@ -165,32 +165,29 @@ def scenario_sharding() -> NamedSharding | None:
     return NamedSharding(mesh, PartitionSpec("scenario"))
 
 
-#: Scenarios per chunk when none is given, by JAX backend, for a sweep of unknown horizon: on CPU a
-#: chunk a few hundred scenarios wide keeps each kernel's working set in cache; an accelerator
-#: needs thousands of scenarios per device to be kept busy (the chunk is split over the devices,
-#: and results do not depend on it).
+#: Scenarios per chunk when none is given, by JAX backend: on CPU a chunk a few hundred scenarios
+#: wide keeps each kernel's working set in cache and a chunk of whole trajectories (``map_chunks``
+#: of a rollout) small; an accelerator needs thousands of scenarios per device to be kept busy
+#: (the chunk is split over the devices, and results do not depend on it).
 DEFAULT_CHUNK = {"cpu": 256}
-#: On CPU, scenario-steps per chunk when the horizon is known (1024 scenarios of 2000 steps): the
-#: chunk is as wide as that allows within :data:`CPU_CHUNK_RANGE`, so short and default horizons
-#: get the wider chunks that run faster (the README's performance section) and long ones keep the
-#: memory of a chunk's trajectories bounded.
-CPU_CHUNK_STEPS = 1024 * 2000
-#: Narrowest and widest default chunk on CPU.
-CPU_CHUNK_RANGE = (256, 1024)
+#: Scenarios per chunk of a kinematic-tier sweep on CPU. A sweep streams its metrics (it keeps a
+#: block of rows, not the trajectories: :func:`jaxmobman.metrics.rollout_metrics`), so its memory
+#: does not grow with the horizon, and 1024 ran fastest at every horizon measured (README,
+#: performance section).
+CPU_SWEEP_CHUNK = 1024
 #: Scenarios per device of a chunk on an accelerator (GPU, TPU).
 ACCELERATOR_CHUNK_PER_DEVICE = 8192
 
 
-def default_chunk_size(horizon: int | None = None, n: int | None = None, tier: str = "kinematic") -> int:
-    """The chunk size a sweep uses when none is given: :data:`DEFAULT_CHUNK`, or on CPU for the
-    kinematic tier with a known ``horizon``, :data:`CPU_CHUNK_STEPS` over it within
-    :data:`CPU_CHUNK_RANGE` (the dynamics tiers keep :data:`DEFAULT_CHUNK`: MJX was no faster in
-    wider chunks); never more than the ``n`` scenarios of the sweep (rounded up to the devices),
-    which would only be padding."""
+def default_chunk_size(n: int | None = None, tier: str = "kinematic") -> int:
+    """The chunk size a sweep of ``n`` scenarios on ``tier`` uses when none is given: on CPU,
+    :data:`CPU_SWEEP_CHUNK` for the kinematic tier and :data:`DEFAULT_CHUNK` for the dynamics
+    tiers (MJX was no faster in wider chunks); on an accelerator
+    :data:`ACCELERATOR_CHUNK_PER_DEVICE` per device. Never more than the ``n`` scenarios of the
+    sweep (rounded up to the devices), which would only be padding."""
     backend = jax.default_backend()
-    if backend == "cpu" and horizon is not None and tier == "kinematic":
-        lo, hi = CPU_CHUNK_RANGE
-        size = min(max(CPU_CHUNK_STEPS // horizon, lo), hi)
+    if backend == "cpu" and tier == "kinematic":
+        size = CPU_SWEEP_CHUNK
     elif backend in DEFAULT_CHUNK:
         size = DEFAULT_CHUNK[backend]
     else:
@@ -217,7 +214,13 @@ def pad_batch(tree: Any, size: int) -> Any:
     return jax.tree_util.tree_map(pad, tree)
 
 
-def chunk_runner(fn: Callable, chunk_size: int, devices: list | None = None, program: tuple | None = None) -> Callable:
+def chunk_runner(
+    fn: Callable,
+    chunk_size: int,
+    devices: list | None = None,
+    program: tuple | None = None,
+    example: tuple | None = None,
+) -> Callable:
     """Jit ``vmap(fn)`` for batches of exactly ``chunk_size`` scenarios, split over the local devices.
 
     ``fn(scenario, *shared) -> pytree`` is a single-scenario function; the returned
@@ -232,50 +235,62 @@ def chunk_runner(fn: Callable, chunk_size: int, devices: list | None = None, pro
     makes the results bitwise independent of the device count: a scenario meets the same machine
     code in every configuration (an SPMD-partitioned program is compiled differently and differs
     in the last bit now and then, which a closed loop can amplify). Every chunk has the same
-    shape, so it compiles once per device. ``devices`` restricts the run to some devices (the C
-    MuJoCo tier uses one: its physics threads take the cores).
+    shape, so it compiles once per device, on a thread per device. ``devices`` restricts the run
+    to some devices (the C MuJoCo tier uses one: its physics threads take the cores). ``run``
+    also takes a chunk already cut: a list of its slices in device order, each on its device (a
+    random sweep draws them so, each device its own slice).
 
     ``program = (name, static, out_tree)`` keeps the traced program in the program cache
     (:func:`jaxmobman.program_cache.load_or_export`): ``static`` is everything ``fn`` depends on
-    besides its arguments, ``out_tree`` the structure of its result.
+    besides its arguments, ``out_tree`` the structure of its result. ``example = (slice, *shared)``
+    (arrays or ``jax.ShapeDtypeStruct``, one device's slice) starts the compilation (or the loading
+    from the caches) at once, in the background, so it overlaps whatever the caller does before
+    the first chunk (a sweep draws its first scenarios meanwhile).
     """
     devices = jax.local_devices() if devices is None else list(devices)
-    compiled: list[bool] = []
-    loaded: list[Callable] = []
+    compiling: list = []  # one future of a compiled program per device, once started
 
-    def program_for(example: tuple) -> Callable:
-        if not loaded:
-            batched = _batched(fn, len(example) - 1)
-            if program is None:
-                loaded.append(batched)
-            else:
-                from jaxmobman import program_cache
+    def start(example: tuple) -> None:
+        batched = _batched(fn, len(example) - 1)
+        if program is not None:
+            from jaxmobman import program_cache
 
-                name, static, out_tree = program
-                loaded.append(program_cache.load_or_export(name, static, batched, example, out_tree))
-        return loaded[0]
+            name, static, out_tree = program
+            batched = program_cache.load_or_export(name, static, batched, example, out_tree)
 
-    def run(chunk: Scenario, *shared):
-        if len(devices) == 1:
-            batched = program_for((chunk, *shared))
-            return jax.tree_util.tree_map(np.asarray, batched(chunk, *shared))
-        n = chunk.batch_size
-        if n % len(devices):
-            raise ValueError(f"chunk of {n} scenarios: expected a multiple of the {len(devices)} devices")
-        step = n // len(devices)
+        def compile_on(device):
+            sharding = jax.sharding.SingleDeviceSharding(device)
+            specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding), example)
+            return batched.lower(*specs).compile()
+
+        pool = ThreadPoolExecutor(len(devices))
+        compiling.extend(pool.submit(compile_on, d) for d in devices)
+        pool.shutdown(wait=False)
+
+    if example is not None:
+        start(example)
+
+    def run(chunk: Scenario | list[Scenario], *shared):
+        if isinstance(chunk, list):  # already cut: one slice on each device, in device order
+            if len(chunk) != len(devices):
+                raise ValueError(f"{len(chunk)} slices of a chunk: expected one per device ({len(devices)})")
+            slices = chunk
+        elif len(devices) == 1:
+            slices = [chunk]
+        else:
+            n = chunk.batch_size
+            if n % len(devices):
+                raise ValueError(f"chunk of {n} scenarios: expected a multiple of the {len(devices)} devices")
+            step = n // len(devices)
+            slices = [jax.device_put(chunk[i * step : (i + 1) * step], d) for i, d in enumerate(devices)]
         # Every slice is placed before any device starts computing: a slice queued on device 0
         # behind its own computation would hold the other devices back.
-        pieces = [
-            (jax.device_put(chunk[i * step : (i + 1) * step], d), *jax.device_put(shared, d))
-            for i, d in enumerate(devices)
-        ]
-        batched = program_for(pieces[0])
-        if not compiled:  # the first call compiles once per device: do it in parallel
-            with ThreadPoolExecutor(len(devices)) as pool:
-                parts = list(pool.map(lambda args: batched(*args), pieces))
-            compiled.append(True)
-        else:
-            parts = [batched(*args) for args in pieces]
+        pieces = [(piece, *jax.device_put(shared, d)) for piece, d in zip(slices, devices)]
+        if not compiling:
+            start(pieces[0])
+        parts = [future.result()(*args) for future, args in zip(compiling, pieces)]
+        if len(parts) == 1:
+            return jax.tree_util.tree_map(np.asarray, parts[0])
         return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
 
     return run

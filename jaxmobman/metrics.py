@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmobman._util import ordered_mean, ordered_sum
-from jaxmobman.closed_loop import Trajectory
+from jaxmobman._util import ordered_sum
+from jaxmobman.closed_loop import Trajectory, closed_loop_step, init_carry
 from jaxmobman.potentials import CONSTRAINTS
 from jaxmobman.robot import Robot
 
@@ -61,30 +61,83 @@ class Metrics(NamedTuple):
     speed_ratio: jax.Array  # sum |xi_dot*_f| / sum |xi_dot*| (1 when the operator never moves)
 
 
-def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
-    """Metrics of one trajectory (a single-scenario function: vmap it for batches)."""
-    clearance = traj.clearance
-    min_clearance = jnp.min(clearance)
+#: Control steps per block of a streamed rollout (:func:`rollout_metrics`); a power of two, so
+#: that the blocks' pairwise sums combine into exactly the pairwise sum of the whole run.
+BLOCK_STEPS = 32
+
+
+class _Partial(NamedTuple):
+    """The reductions of a run of consecutive steps from which :func:`_finish` makes the metrics:
+    extremes, step counts and pairwise sums (``ordered_sum``)."""
+
+    min_clearance: jax.Array
+    max_excess: jax.Array  # [rad] largest excursion beyond a joint limit (0 if none)
+    max_u_ratio: jax.Array
+    max_u_ratio_raw: jax.Array
+    max_accel: jax.Array
+    max_applied: jax.Array
+    tracking_max: jax.Array
+    guard: jax.Array  # steps counted (float: exact below 2**24 steps)
+    accel_guard: jax.Array
+    accel_violation: jax.Array
+    saturated: jax.Array
+    infeasible: jax.Array
+    active: jax.Array  # (C,) steps each constraint was active
+    err2: jax.Array  # pairwise sums
+    raw_speed: jax.Array
+    filt_speed: jax.Array
+    alpha: jax.Array
+
+
+def _partial(robot: Robot, traj: Trajectory, u_prev: jax.Array, applied_prev: jax.Array, dt: float) -> _Partial:
+    """The reductions of the rows ``traj`` (T', ...) of a run, whose step before them sent
+    ``u_prev`` (4,) and realised ``applied_prev`` (zeros before the first step: from rest)."""
+    dtype = traj.clearance.dtype
+
+    def count(mask):
+        return jnp.sum(mask.astype(dtype), axis=0)
+
     lo, hi = robot.joint_limits[None, :, 0], robot.joint_limits[None, :, 1]  # (1, 2)
     qb = traj.q[:, 0:2]
-    excess = jnp.max(jnp.maximum(jnp.maximum(lo - qb, qb - hi), 0.0))
-    u_ratio = jnp.max(jnp.abs(traj.u_cmd) / robot.u_max[None])
-    # From rest: the command before the first step is 0, so the jump of the first command counts.
-    rest = jnp.zeros_like(traj.u_cmd[:1])
-    accel = jnp.abs(jnp.diff(traj.u_cmd, axis=0, prepend=rest)) / dt / robot.u_dot_max[None]
-    max_accel = jnp.max(accel)
-    applied = jnp.abs(jnp.diff(traj.u_applied, axis=0, prepend=rest)) / dt / robot.u_dot_max[None]
+    accel = jnp.abs(jnp.diff(traj.u_cmd, axis=0, prepend=u_prev[None])) / dt / robot.u_dot_max[None]
+    applied = jnp.abs(jnp.diff(traj.u_applied, axis=0, prepend=applied_prev[None])) / dt / robot.u_dot_max[None]
     err = jnp.linalg.norm(traj.xi_ref - traj.xi, axis=-1)
-    tracking_max = jnp.max(err)
-    raw_speed = ordered_sum(jnp.linalg.norm(traj.xi_dot_raw, axis=-1))
-    filt_speed = ordered_sum(jnp.linalg.norm(traj.xi_dot_f, axis=-1))
+    n_constraints = traj.indicators.shape[-1]
+    return _Partial(
+        min_clearance=jnp.min(traj.clearance),
+        max_excess=jnp.max(jnp.maximum(jnp.maximum(lo - qb, qb - hi), 0.0)),
+        max_u_ratio=jnp.max(jnp.abs(traj.u_cmd) / robot.u_max[None]),
+        max_u_ratio_raw=jnp.max(traj.u_ratio_raw),
+        max_accel=jnp.max(accel),
+        max_applied=jnp.max(applied),
+        tracking_max=jnp.max(err),
+        guard=count(traj.u_ratio_raw > 1.0 + LIMIT_SLACK),
+        accel_guard=count(traj.accel_ratio_raw > 1.0 + LIMIT_SLACK),
+        accel_violation=count(jnp.max(accel, axis=-1) > 1.0 + LIMIT_SLACK),
+        saturated=count(traj.saturated),
+        infeasible=count(traj.infeasible),
+        active=count(jax.nn.one_hot(traj.active, n_constraints, dtype=dtype)),
+        err2=ordered_sum(err**2),
+        raw_speed=ordered_sum(jnp.linalg.norm(traj.xi_dot_raw, axis=-1)),
+        filt_speed=ordered_sum(jnp.linalg.norm(traj.xi_dot_f, axis=-1)),
+        alpha=ordered_sum(traj.alpha),
+    )
+
+
+def _finish(parts: _Partial, steps: int) -> Metrics:
+    """The metrics of a run of ``steps`` steps from the partials of its consecutive pieces
+    (stacked along a leading axis, in order)."""
+    min_clearance = jnp.min(parts.min_clearance)
+    excess = jnp.max(parts.max_excess)
+    u_ratio = jnp.max(parts.max_u_ratio)
+    max_accel = jnp.max(parts.max_accel)
+    tracking_max = jnp.max(parts.tracking_max)
+    raw_speed, filt_speed = ordered_sum(parts.raw_speed), ordered_sum(parts.filt_speed)
     speed_ratio = jnp.where(raw_speed > 0, filt_speed / jnp.where(raw_speed > 0, raw_speed, 1.0), 1.0)
     collision = min_clearance <= 0.0
     jl = excess > 0.0
     act = u_ratio > 1.0 + LIMIT_SLACK
     track_fail = tracking_max >= TRACKING_TOLERANCE
-    n_constraints = traj.indicators.shape[-1]
-    active_fraction = jnp.mean(jax.nn.one_hot(traj.active, n_constraints, dtype=clearance.dtype), axis=0)
     return Metrics(
         success=~(collision | jl | act | track_fail),
         collision=collision,
@@ -93,22 +146,71 @@ def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
         max_joint_excess=excess,
         actuator_limit_violation=act,
         max_abs_u_ratio=u_ratio,
-        max_u_ratio_raw=jnp.max(traj.u_ratio_raw),
-        guard_fraction=jnp.mean(traj.u_ratio_raw > 1.0 + LIMIT_SLACK),
-        accel_guard_fraction=jnp.mean(traj.accel_ratio_raw > 1.0 + LIMIT_SLACK),
+        max_u_ratio_raw=jnp.max(parts.max_u_ratio_raw),
+        guard_fraction=jnp.sum(parts.guard) / steps,
+        accel_guard_fraction=jnp.sum(parts.accel_guard) / steps,
         accel_violation=max_accel > 1.0 + LIMIT_SLACK,
         max_accel_ratio=max_accel,
-        accel_violation_fraction=jnp.mean(jnp.max(accel, axis=-1) > 1.0 + LIMIT_SLACK),
-        max_applied_accel_ratio=jnp.max(applied),
-        torque_saturation_fraction=jnp.mean(traj.saturated),
-        infeasible_fraction=jnp.mean(traj.infeasible),
-        tracking_rmse=jnp.sqrt(ordered_mean(err**2)),
+        accel_violation_fraction=jnp.sum(parts.accel_violation) / steps,
+        max_applied_accel_ratio=jnp.max(parts.max_applied),
+        torque_saturation_fraction=jnp.sum(parts.saturated) / steps,
+        infeasible_fraction=jnp.sum(parts.infeasible) / steps,
+        tracking_rmse=jnp.sqrt(ordered_sum(parts.err2) / steps),
         tracking_max=tracking_max,
         tracking_failure=track_fail,
-        active_fraction=active_fraction,
-        alpha_mean=ordered_mean(traj.alpha),
+        active_fraction=jnp.sum(parts.active, axis=0) / steps,
+        alpha_mean=ordered_sum(parts.alpha) / steps,
         speed_ratio=speed_ratio,
     )
+
+
+def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
+    """Metrics of one trajectory (a single-scenario function: vmap it for batches)."""
+    rest = jnp.zeros_like(traj.u_cmd[0])  # from rest: the command before the first step is 0
+    part = _partial(robot, traj, rest, rest, dt)
+    return _finish(jax.tree.map(lambda x: x[None], part), traj.q.shape[0])
+
+
+def rollout_metrics(plant, controller, robot: Robot, gains, scenario) -> Metrics:
+    """The metrics of ``scenario``'s closed-loop run without keeping its trajectory: bit for bit
+    ``scenario_metrics(robot, rollout(plant, controller, robot, gains, scenario), dt)``.
+
+    The run is scanned in blocks of :data:`BLOCK_STEPS` steps (and a shorter last one); each
+    block's rows are reduced to a :class:`_Partial` as soon as they exist, so a batch holds a
+    block of rows, not a run (a sweep's chunk held 180 MB of rows per device at T = 2000, and
+    the operating system mapped them afresh for every chunk). Extremes and step counts combine
+    exactly; the pairwise sums of blocks of a power-of-two length combine into the pairwise sum
+    of the whole run (``ordered_sum``'s tree pairs aligned blocks first). So from the same rows
+    the metrics are the same bits (``tests/test_closed_loop.py``). XLA may round a row's
+    arithmetic differently in another program, by a last bit: the demo's sweep gave every metric
+    bitwise as the stored trajectories did, but ``tracking_rmse``, by at most 7e-9 m in 239 of
+    4096 scenarios.
+    """
+    carry = init_carry(plant, controller, robot, gains, scenario.q0, scenario.obstacles.shape[0])
+
+    def step(carry, xi_dot_cmd):
+        return closed_loop_step(
+            plant, controller, robot, gains, scenario.obstacles, scenario.obstacle_mask, scenario.dt, carry, xi_dot_cmd
+        )
+
+    def block(state, joystick):
+        carry, u_prev, applied_prev = state
+        carry, rows = jax.lax.scan(step, carry, joystick)
+        part = _partial(robot, rows, u_prev, applied_prev, scenario.dt)
+        return (carry, rows.u_cmd[-1], rows.u_applied[-1]), part
+
+    steps = scenario.horizon
+    full = steps // BLOCK_STEPS
+    rest = jnp.zeros((4,), scenario.joystick.dtype)
+    state, parts = (carry, rest, rest), []
+    if full:
+        blocks = scenario.joystick[: full * BLOCK_STEPS].reshape(full, BLOCK_STEPS, -1)
+        state, stacked = jax.lax.scan(block, state, blocks)
+        parts.append(stacked)
+    if steps % BLOCK_STEPS:
+        _, tail = block(state, scenario.joystick[full * BLOCK_STEPS :])
+        parts.append(jax.tree.map(lambda x: x[None], tail))
+    return _finish(jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts), steps)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:

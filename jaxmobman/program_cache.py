@@ -123,8 +123,9 @@ def load_or_export(name: str, static: tuple, fn: Callable, args: tuple, out_tree
     """``fn`` (a jitted function of ``args``' structure) as a program loaded from the folder, or
     exported into it now; ``fn`` itself when there is no folder or ``static`` cannot be described.
 
-    The returned function takes arguments of ``args``' structure and returns ``out_tree``'s
-    (a ``PyTreeDef`` of ``fn``'s result), on the devices of its arguments.
+    The returned function is jitted (it can be lowered and compiled ahead of time); it takes
+    arguments of ``args``' structure (arrays or ``jax.ShapeDtypeStruct``) and returns
+    ``out_tree``'s (a ``PyTreeDef`` of ``fn``'s result), on the devices of its arguments.
     """
     where = folder()
     entry = None if where is None else key(name, static, args)
@@ -159,4 +160,4 @@ def load_or_export(name: str, static: tuple, fn: Callable, args: tuple, out_tree
     def run(*call_args):
         return jax.tree.unflatten(out_tree, exported.call(*jax.tree.leaves(call_args)))
 
-    return run
+    return jax.jit(run)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -227,13 +228,30 @@ def random_scenarios(
     if not (isinstance(n, int) and n >= 1):
         raise ValueError(f"n = {n!r}: expected an integer >= 1 scenarios")
     robot = Robot() if robot is None else robot
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(start, start + n))
-    return _random_batch(keys, config, robot)
+    data, impl = key_parts(key)
+    return draw_program(config, n, impl)(data, jnp.int32(start), robot)
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _random_batch(keys, config, robot):
-    return jax.vmap(lambda k: random_scenario(k, config, robot))(keys)
+def key_parts(key: jax.Array) -> tuple[jax.Array, str]:
+    """A stream's key as its raw data and the name of its PRNG implementation (a legacy
+    ``uint32`` key is the default implementation's data)."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(key), str(jax.random.key_impl(key))
+    return key, str(jax.random.key_impl(jax.random.wrap_key_data(key)))
+
+
+@functools.lru_cache(maxsize=32)
+def draw_program(config: GeneratorConfig, n: int, impl: str) -> Callable:
+    """The jitted program ``(key_data, start, robot) -> Scenario`` of scenarios ``start .. start +
+    n - 1`` of a stream (``key_data``: the raw data of the stream's key, of PRNG implementation
+    ``impl``; ``start``: an int32 scalar, traced, so every block of ``n`` shares the program)."""
+
+    def draw(key_data, start, robot):
+        key = jax.random.wrap_key_data(key_data, impl=impl)
+        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(start + jnp.arange(n, dtype=jnp.int32))
+        return jax.vmap(lambda k: random_scenario(k, config, robot))(keys)
+
+    return jax.jit(draw)
 
 
 # --------------------------------------------------------------------------------------------------

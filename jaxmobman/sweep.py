@@ -25,14 +25,14 @@ import numpy as np
 
 from jaxmobman import folder_lock
 from jaxmobman._util import atomic_write, format_rate
-from jaxmobman.closed_loop import _rollout, _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
+from jaxmobman.closed_loop import _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
 from jaxmobman.control import Gains
 from jaxmobman.controllers import Controller, check_controller, constraint_names, controller_record
 from jaxmobman.controllers.paper import PaperController
-from jaxmobman.metrics import Metrics, format_summary, scenario_metrics, summarize
+from jaxmobman.metrics import Metrics, format_summary, rollout_metrics, summarize
 from jaxmobman.plants import MJX_MAX_PER_DEVICE, make_plant
 from jaxmobman.robot import Robot
-from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
+from jaxmobman.scenario import GeneratorConfig, Scenario, draw_program, key_parts, random_scenarios
 
 
 def tier_chunking(tier: str, chunk_size: int) -> tuple[int, list | None]:
@@ -86,7 +86,7 @@ def sweep_function(plant, controller, dt: float) -> Callable[[Scenario, Robot, G
     every sweep with them reuses one compiled program whatever the robot and gains."""
 
     def fn(scenario: Scenario, robot: Robot, gains: Gains) -> Metrics:
-        return scenario_metrics(robot, _rollout(plant, controller, robot, gains, scenario), dt)
+        return rollout_metrics(plant, controller, robot, gains, scenario)
 
     return fn
 
@@ -195,8 +195,16 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     # The traced chunk program is kept in the program cache (not the C MuJoCo tier's: host callbacks).
     metrics_tree = jax.tree.structure(Metrics(*([0] * len(Metrics._fields))))
     program = None if config.tier == "mujoco" else ("sweep", (plant, controller, dt), metrics_tree)
-    run = chunk_runner(sweep_function(plant, controller, dt), size, devices, program=program)
-    key = jax.random.key(config.seed)
+    per = size // (len(devices) if devices else jax.local_device_count())
+    if scenarios is None:
+        draw, one_slice = _slice_drawer(config, robot, size, devices)
+    else:
+        draw = None
+        one_slice = jax.tree.map(lambda x: jax.ShapeDtypeStruct((per, *np.shape(x)[1:]), x.dtype), scenarios)
+    # The chunk program compiles (or loads) in the background while the first scenarios are drawn.
+    run = chunk_runner(
+        sweep_function(plant, controller, dt), size, devices, program=program, example=(one_slice, robot, gains)
+    )
     spans = list(iter_chunks(config.n, size))
     collective = collective and count > 1
     if collective and len(spans) < count:
@@ -216,10 +224,7 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     t_steady, steps_steady = None, 0  # throughput after the first chunk (which includes compilation)
     for start, stop in todo:
         t_chunk = time.perf_counter()
-        if scenarios is not None:
-            chunk = pad_batch(scenarios[start:stop], size)
-        else:
-            chunk = random_scenarios(key, size, config.generator, robot, start=start)
+        chunk = pad_batch(scenarios[start:stop], size) if draw is None else draw(start)
         result = trim(run(chunk, robot, gains), stop - start)
         now = time.perf_counter()
         if compile_s is None:
@@ -289,6 +294,37 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     if count == 1:
         shutil.rmtree(chunks_dir)
     return summary
+
+
+def _slice_drawer(config: SweepConfig, robot: Robot, size: int, devices: list | None) -> tuple[Callable, Scenario]:
+    """``(draw, shapes)``: ``draw(start)`` gives the random scenarios ``start .. start + size - 1``
+    of the sweep's stream (those :func:`random_scenarios` gives) as one slice per device, each
+    drawn on its device by the generator's program (kept in the program cache): no copy between
+    devices; ``shapes`` is one slice's (``jax.ShapeDtypeStruct`` leaves).
+
+    The generator is a program apart from the chunk's, so sweeps of other generator settings (a
+    factorial's cells) share one compiled chunk program."""
+    from jaxmobman import program_cache
+
+    devices = jax.local_devices() if devices is None else devices
+    per = size // len(devices)
+    data, impl = key_parts(jax.random.key(config.seed))
+    program = program_cache.load_or_export(
+        "scenarios",
+        (config.generator, per, impl),
+        draw_program(config.generator, per, impl),
+        (data, np.int32(0), robot),
+        jax.tree.structure(Scenario(0, 0, 0, 0, dt=config.generator.dt)),
+    )
+    placed = [jax.device_put((data, robot), d) for d in devices]
+
+    def draw(start: int) -> list[Scenario]:
+        return [
+            program(key, jax.device_put(np.int32(start + i * per), d), robot_d)
+            for i, (d, (key, robot_d)) in enumerate(zip(devices, placed))
+        ]
+
+    return draw, jax.eval_shape(program, data, np.int32(0), robot)
 
 
 def _read_chunk(chunks_dir: Path, start: int, stop: int, run_id: str) -> dict:

@@ -54,16 +54,21 @@ def _run_installed(installed, cwd, args):
     import subprocess
 
     env = {**os.environ, "PYTHONPATH": str(installed)}
-    code = "import jaxmobman, sys; print(jaxmobman.__file__); sys.exit(jaxmobman.cli.main(sys.argv[1:]))"
+    # The console command's own entry (main, then a quick exit): its output must still come out whole.
+    code = "import jaxmobman; print(jaxmobman.__file__); jaxmobman.cli.entry()"
     run = subprocess.run(
         [sys.executable, "-c", "import jaxmobman.cli; " + code, *args], cwd=cwd, env=env, capture_output=True, text=True
     )
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.splitlines()[0].startswith(str(installed))  # the installed copy, not this tree
+    return run
 
 
 def test_a_normal_install_runs_a_sweep_and_ships_its_files(installed, tmp_path):
-    _run_installed(installed, tmp_path, ["sweep", "--n", "4", "--horizon", "20", "--out", str(tmp_path / "sweep")])
+    run = _run_installed(
+        installed, tmp_path, ["sweep", "--n", "4", "--horizon", "20", "--out", str(tmp_path / "sweep")]
+    )
+    assert "success rate" in run.stdout and "summary.json" in run.stdout  # all of it, through the quick exit
     assert json.loads((tmp_path / "sweep" / "summary.json").read_text())["n"] == 4
     shipped = {p.name for p in (installed / "jaxmobman" / "teleop" / "static").iterdir()}
     assert shipped == {p.name for p in (ROOT / "jaxmobman" / "teleop" / "static").iterdir()}  # the live page

@@ -4,7 +4,7 @@ import pytest
 
 import jaxmobman as jm
 from jaxmobman.closed_loop import _rollout_jit, map_chunks
-from jaxmobman.metrics import scenario_metrics, summarize, wilson_interval
+from jaxmobman.metrics import BLOCK_STEPS, rollout_metrics, scenario_metrics, summarize, wilson_interval
 
 PLANT, CTRL = jm.KinematicPlant(), jm.PaperController()
 
@@ -111,3 +111,79 @@ def test_paper_mission_avoids_obstacles_with_commands_within_limits(form):
         assert sum(slowed) >= 3
         assert float(m.min_clearance) >= float(gains.obstacle_stop) - 0.01
         assert float(m.max_accel_ratio) <= 1.0 + 1e-5
+
+
+def _random_rows(rng, steps, n_constraints=4):
+    """A trajectory of random rows. The positions are multiples of 1/64 (their errors and norms
+    are exact in any order of operations); alpha is random, so its sums depend on their order."""
+
+    def dyadic(*shape):
+        return (rng.integers(-64, 64, shape) / 64).astype(np.float32)
+
+    return jm.Trajectory(
+        q=dyadic(steps, 7) * 4,
+        xi=dyadic(steps, 2),
+        xi_ref=dyadic(steps, 2),
+        xi_dot_raw=dyadic(steps, 2),
+        xi_dot_f=dyadic(steps, 2),
+        u_cmd=dyadic(steps, 4),
+        u_applied=dyadic(steps, 4),
+        u_ratio_raw=rng.uniform(0.5, 1.01, steps).astype(np.float32),
+        accel_ratio_raw=rng.uniform(0.5, 1.01, steps).astype(np.float32),
+        alpha=rng.uniform(0, 1, steps).astype(np.float32),
+        active=rng.integers(0, n_constraints, steps).astype(np.int32),
+        beta=np.ones(steps, np.float32),
+        potential=np.zeros(steps, np.float32),
+        potentials=np.zeros((steps, n_constraints), np.float32),
+        indicators=np.zeros((steps, n_constraints), np.float32),
+        clearance=rng.uniform(-0.01, 2, steps).astype(np.float32),
+        k_f=np.ones(steps, np.float32),
+        saturated=rng.uniform(size=steps) < 0.1,
+        infeasible=rng.uniform(size=steps) < 0.1,
+    )
+
+
+@pytest.mark.parametrize("steps", [2000, 100, 64, 20])
+def test_metrics_of_blocks_combine_into_the_metrics_of_the_whole_run_exactly(rng, steps):
+    """The reductions rollout_metrics streams, block by block of BLOCK_STEPS rows (and a shorter
+    last one), combine into scenario_metrics of the whole run bit for bit: extremes, counts,
+    the commands' changes across block edges and the pairwise sums (alpha's, order-sensitive)."""
+    from jaxmobman.metrics import _finish, _partial
+
+    robot = jm.Robot()
+    traj = _random_rows(rng, steps)
+    whole = jax.jit(scenario_metrics, static_argnums=2)(robot, traj, 0.01)  # both compiled, as in a sweep
+    parts, prev = [], (np.zeros(4, np.float32), np.zeros(4, np.float32))
+    for start in range(0, steps, BLOCK_STEPS):
+        rows = jax.tree.map(lambda x, start=start: x[start : start + BLOCK_STEPS], traj)
+        parts.append(_partial(robot, rows, *prev, 0.01))
+        prev = (rows.u_cmd[-1], rows.u_applied[-1])
+    blocked = jax.jit(_finish, static_argnums=1)(jax.tree.map(lambda *xs: np.stack(xs), *parts), steps)
+    for name, a, b in zip(whole._fields, whole, blocked):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    # A wrong combination would show: the pairwise sum of alpha is not the running sum.
+    running = np.float32(0)
+    for a in traj.alpha:
+        running = np.float32(running + a)
+    if steps == 2000:
+        assert float(whole.alpha_mean) != float(running / steps)
+
+
+def test_streamed_metrics_are_those_of_the_rollout():
+    """rollout_metrics (no trajectory kept) against scenario_metrics of the stored rollout, over
+    three blocks and a shorter last one: the same flags; the float metrics the same up to the last
+    bits XLA may round differently in two programs (a last-bit change of a command, ~6e-8, is
+    ~6e-6 of an acceleration ratio once differenced over dt = 0.01 s)."""
+    robot, gains = jm.Robot(), jm.Gains()
+    batch = jm.random_scenarios(jax.random.key(3), 8, jm.GeneratorConfig(horizon=100, aggressiveness=1.0))
+    streamed = jax.jit(jax.vmap(lambda sc: rollout_metrics(PLANT, CTRL, robot, gains, sc)))(batch)
+    stored = jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt))(
+        jm.batch_rollout(PLANT, CTRL, robot, gains, batch)
+    )
+    for name, a, b in zip(stored._fields, stored, streamed):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype == bool:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=name)
+    assert not np.all(np.asarray(stored.alpha_mean) == 1.0)  # a run that did not stand still

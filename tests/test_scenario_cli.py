@@ -7,6 +7,7 @@ import pytest
 
 import jaxmobman as jm
 from jaxmobman.cli import main
+from jaxmobman.metrics import Metrics
 
 
 def test_generators_deterministic_per_key_and_chunking():
@@ -115,28 +116,17 @@ def test_cli_sweep_writes_files_and_repeats_identically(tmp_path, capsys):
 
 
 def test_cli_sweep_replays_a_scenario_file_and_saves_scenarios(tmp_path):
+    # A random sweep draws its scenarios on each device; the saved scenarios, replayed from the
+    # file, give every metric bit for bit (two chunks, one padded).
     saved = tmp_path / "sc.npz"
-    assert (
-        main(
-            [
-                "sweep",
-                "--n",
-                "3",
-                "--horizon",
-                "100",
-                "--out",
-                str(tmp_path / "a"),
-                "--no-progress",
-                "--save-scenarios",
-                str(saved),
-            ]
-        )
-        == 0
-    )
-    assert main(["sweep", "--scenarios", str(saved), "--out", str(tmp_path / "b"), "--no-progress"]) == 0
+    common = ["--chunk-size", "4", "--no-progress"]
+    random_run = ["sweep", "--n", "6", "--horizon", "300", "--aggressiveness", "1", "--out", str(tmp_path / "a")]
+    assert main([*random_run, *common, "--save-scenarios", str(saved)]) == 0
+    assert main(["sweep", "--scenarios", str(saved), "--out", str(tmp_path / "b"), *common]) == 0
     a = np.load(tmp_path / "a" / "metrics.npz")
     b = np.load(tmp_path / "b" / "metrics.npz")
-    np.testing.assert_array_equal(a["tracking_rmse"], b["tracking_rmse"])
+    for name in Metrics._fields:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
 @pytest.mark.parametrize(
@@ -191,8 +181,8 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
     real_runner = sweep.chunk_runner
     calls = []
 
-    def interrupted_runner(fn, size, devices=None, program=None):
-        run = real_runner(fn, size, devices, program)
+    def interrupted_runner(*args, **kwargs):
+        run = real_runner(*args, **kwargs)
 
         def wrapped(chunk, *shared):
             calls.append(1)
@@ -210,8 +200,8 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
 
     counted = []
 
-    def counting_runner(fn, size, devices=None, program=None):
-        run = real_runner(fn, size, devices, program)
+    def counting_runner(*args, **kwargs):
+        run = real_runner(*args, **kwargs)
 
         def wrapped(chunk, *shared):
             counted.append(1)

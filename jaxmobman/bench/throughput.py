@@ -9,7 +9,7 @@ Run with ``jaxmobman bench [--out FILE]`` (or ``python benchmarks/throughput.py`
    plain per-scenario matrix form, at the same N;
 3. a per-step Python loop over one scenario (the matrix form with N = 1);
 4. the peak resident memory of ``jaxmobman sweep --n 16384 --horizon 6000`` with the default
-   chunking, in a child process.
+   chunking, in a child process, cold (compiling) and warm (the sweep itself).
 
 Each figure is the best of ``--repeats`` runs (these machines are noisy: compare the ratios, which
 are measured in the same process minutes apart). The record is printed and written as JSON.
@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -161,16 +160,44 @@ def agreement(n: int, horizon: int) -> dict:
     }
 
 
+#: The memory sweep's child: the command, then its own peak resident set (``VmHWM``, kB) on its last
+#: line of stderr. A child's ``ru_maxrss`` would not do: Linux carries into it the RSS of the process
+#: it was forked from (this benchmark's, over 1 GB by then).
+_MEMORY_CHILD = (
+    "import sys\n"
+    "from jaxmobman.cli import main\n"
+    "code = main(sys.argv[1:])\n"
+    "peak = [line.split()[1] for line in open('/proc/self/status') if line.startswith('VmHWM')]\n"
+    "sys.stderr.write(f'\\nVmHWM {peak[0] if peak else -1}\\n')\n"
+    "sys.exit(code)\n"
+)
+
+
 def measure_memory(n: int, horizon: int) -> dict:
-    """Peak RSS of a default-chunked sweep in a child process (``ru_maxrss`` of the child)."""
+    """Peak RSS of a default-chunked sweep in a child process, twice on a fresh compilation cache:
+    cold (the peak is XLA compiling the program) and warm (the peak of the sweep itself)."""
+    peaks, walls = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "jaxmobman.cli", "sweep", "--n", str(n), "--horizon", str(horizon)]
-        cmd += ["--out", tmp, "--no-progress"]
-        t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-        wall = time.perf_counter() - t0
-    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return {"peak_rss_mb": peak_kb / 1024, "memory_sweep": {"n": n, "horizon": horizon, "wall_s": wall}}
+        args = ["sweep", "--n", str(n), "--horizon", str(horizon), "--out", str(Path(tmp) / "out")]
+        args += ["--no-progress", "--compile-cache", str(Path(tmp) / "cache")]
+        for _ in range(2):
+            t0 = time.perf_counter()
+            child = subprocess.run(
+                [sys.executable, "-c", _MEMORY_CHILD, *args],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            if child.returncode:
+                raise RuntimeError(f"memory sweep failed ({child.returncode}): {child.stderr[-2000:]}")
+            walls.append(time.perf_counter() - t0)
+            kb = float(child.stderr.strip().splitlines()[-1].split()[1])
+            peaks.append(kb / 1024 if kb >= 0 else float("nan"))
+    return {
+        "peak_rss_mb": peaks[1],
+        "peak_rss_mb_cold": peaks[0],
+        "memory_sweep": {"n": n, "horizon": horizon, "wall_s": walls[1], "wall_s_cold": walls[0]},
+    }
 
 
 def run(
@@ -188,7 +215,7 @@ def run(
     import jaxmobman as jm
     from jaxmobman.closed_loop import default_chunk_size
 
-    chunk = default_chunk_size(horizon, n) if chunk is None else chunk  # the chunk a sweep takes
+    chunk = default_chunk_size(n) if chunk is None else chunk  # the chunk a sweep takes
     log(f"jaxmobman bench: N = {n}, T = {horizon}, float32, chunks of {chunk}")
 
     jax_result = measure_jax(n, horizon, chunk, repeats, one_device=not quick)
@@ -278,7 +305,8 @@ def format_record(r: dict) -> str:
     if r.get("peak_rss_mb") is not None:
         m = r["memory_sweep"]
         lines.append(
-            f"peak RSS of a sweep N = {m['n']}, T = {m['horizon']}: {r['peak_rss_mb']:.0f} MB ({m['wall_s']:.0f} s)"
+            f"peak RSS of a sweep N = {m['n']}, T = {m['horizon']}: {r['peak_rss_mb']:.0f} MB warm "
+            f"({m['wall_s']:.0f} s), {r['peak_rss_mb_cold']:.0f} MB compiling it ({m['wall_s_cold']:.0f} s)"
         )
     return "\n".join(lines)
 
