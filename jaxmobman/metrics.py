@@ -127,6 +127,10 @@ def _partial(robot: Robot, traj: Trajectory, u_prev: jax.Array, applied_prev: ja
 def _finish(parts: _Partial, steps: int) -> Metrics:
     """The metrics of a run of ``steps`` steps from the partials of its consecutive pieces
     (stacked along a leading axis, in order)."""
+
+    def share(counts):  # of the run's steps
+        return jnp.sum(counts, axis=0) / steps
+
     min_clearance = jnp.min(parts.min_clearance)
     excess = jnp.max(parts.max_excess)
     u_ratio = jnp.max(parts.max_u_ratio)
@@ -147,18 +151,18 @@ def _finish(parts: _Partial, steps: int) -> Metrics:
         actuator_limit_violation=act,
         max_abs_u_ratio=u_ratio,
         max_u_ratio_raw=jnp.max(parts.max_u_ratio_raw),
-        guard_fraction=jnp.sum(parts.guard) / steps,
-        accel_guard_fraction=jnp.sum(parts.accel_guard) / steps,
+        guard_fraction=share(parts.guard),
+        accel_guard_fraction=share(parts.accel_guard),
         accel_violation=max_accel > 1.0 + LIMIT_SLACK,
         max_accel_ratio=max_accel,
-        accel_violation_fraction=jnp.sum(parts.accel_violation) / steps,
+        accel_violation_fraction=share(parts.accel_violation),
         max_applied_accel_ratio=jnp.max(parts.max_applied),
-        torque_saturation_fraction=jnp.sum(parts.saturated) / steps,
-        infeasible_fraction=jnp.sum(parts.infeasible) / steps,
+        torque_saturation_fraction=share(parts.saturated),
+        infeasible_fraction=share(parts.infeasible),
         tracking_rmse=jnp.sqrt(ordered_sum(parts.err2) / steps),
         tracking_max=tracking_max,
         tracking_failure=track_fail,
-        active_fraction=jnp.sum(parts.active, axis=0) / steps,
+        active_fraction=share(parts.active),
         alpha_mean=ordered_sum(parts.alpha) / steps,
         speed_ratio=speed_ratio,
     )

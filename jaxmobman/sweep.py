@@ -195,9 +195,9 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     # The traced chunk program is kept in the program cache (not the C MuJoCo tier's: host callbacks).
     metrics_tree = jax.tree.structure(Metrics(*([0] * len(Metrics._fields))))
     program = None if config.tier == "mujoco" else ("sweep", (plant, controller, dt), metrics_tree)
-    per = size // (len(devices) if devices else jax.local_device_count())
+    per = size // (len(devices) if devices else jax.local_device_count())  # scenarios per device
     if scenarios is None:
-        draw, one_slice = _slice_drawer(config, robot, size, devices)
+        draw, one_slice = _slice_drawer(config, robot, per, devices or jax.local_devices())
     else:
         draw = None
         one_slice = jax.tree.map(lambda x: jax.ShapeDtypeStruct((per, *np.shape(x)[1:]), x.dtype), scenarios)
@@ -296,18 +296,16 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     return summary
 
 
-def _slice_drawer(config: SweepConfig, robot: Robot, size: int, devices: list | None) -> tuple[Callable, Scenario]:
-    """``(draw, shapes)``: ``draw(start)`` gives the random scenarios ``start .. start + size - 1``
-    of the sweep's stream (those :func:`random_scenarios` gives) as one slice per device, each
-    drawn on its device by the generator's program (kept in the program cache): no copy between
-    devices; ``shapes`` is one slice's (``jax.ShapeDtypeStruct`` leaves).
+def _slice_drawer(config: SweepConfig, robot: Robot, per: int, devices: list) -> tuple[Callable, Scenario]:
+    """``(draw, shapes)``: ``draw(start)`` gives the random scenarios ``start ..`` of the sweep's
+    stream (those :func:`random_scenarios` gives) as one slice of ``per`` per device, each drawn on
+    its device by the generator's program (kept in the program cache): no copy between devices;
+    ``shapes`` is one slice's (``jax.ShapeDtypeStruct`` leaves).
 
     The generator is a program apart from the chunk's, so sweeps of other generator settings (a
     factorial's cells) share one compiled chunk program."""
     from jaxmobman import program_cache
 
-    devices = jax.local_devices() if devices is None else devices
-    per = size // len(devices)
     data, impl = key_parts(jax.random.key(config.seed))
     program = program_cache.load_or_export(
         "scenarios",
