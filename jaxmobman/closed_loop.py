@@ -10,6 +10,7 @@ chunk's scenario axis across the available JAX devices.
 from __future__ import annotations
 
 import functools
+import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -259,9 +260,19 @@ def chunk_runner(
             batched = program_cache.load_or_export(name, static, batched, example, out_tree)
 
         def compile_on(device):
-            sharding = jax.sharding.SingleDeviceSharding(device)
-            specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding), example)
-            return batched.lower(*specs).compile()
+            leaves, tree = jax.tree.flatten(example)
+            known = (batched, device, tree, tuple((np.shape(x), np.dtype(x.dtype)) for x in leaves))
+            with _COMPILED_LOCK:
+                compiled = _COMPILED.pop(known, None)  # re-inserted below: the most recent last
+            if compiled is None:
+                sharding = jax.sharding.SingleDeviceSharding(device)
+                specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding), example)
+                compiled = batched.lower(*specs).compile()
+            with _COMPILED_LOCK:
+                _COMPILED[known] = compiled
+                while len(_COMPILED) > _COMPILED_KEPT:
+                    del _COMPILED[next(iter(_COMPILED))]
+            return compiled
 
         pool = ThreadPoolExecutor(len(devices))
         compiling.extend(pool.submit(compile_on, d) for d in devices)
@@ -296,6 +307,13 @@ def chunk_runner(
     return run
 
 
+#: Chunk programs compiled in this process, by (program, device, argument shapes): a runner made
+#: again for the same work (each validation of a tuning run) does not read the compilation cache again.
+_COMPILED: dict = {}
+_COMPILED_KEPT = 64
+_COMPILED_LOCK = threading.Lock()
+
+
 @functools.lru_cache(maxsize=32)
 def _batched(fn: Callable, n_shared: int = 0) -> Callable:
     """``jit(vmap(fn))`` over the first argument, one per function object, so repeated calls
@@ -310,6 +328,7 @@ def map_chunks(
     on_chunk: Callable | None = None,
     shared: tuple = (),
     devices: list | None = None,
+    program: tuple | None = None,
 ) -> Any:
     """Apply the single-scenario ``fn`` to every scenario of a batch, ``chunk_size`` at a time.
 
@@ -318,11 +337,11 @@ def map_chunks(
     Results are gathered to host NumPy arrays; the last chunk is padded and trimmed, so the result
     of scenario i does not depend on the chunk size or the device count.
     ``on_chunk(start, stop, result)`` is called after each chunk (progress, checkpoints).
-    ``devices``: as in :func:`chunk_runner`.
+    ``devices``, ``program``: as in :func:`chunk_runner`.
     """
     n = scenarios.batch_size
     size = _round_chunk(chunk_size)
-    run = chunk_runner(fn, size, devices)
+    run = chunk_runner(fn, size, devices, program)
     parts = []
     for start, stop in iter_chunks(n, size):
         chunk = pad_batch(scenarios[start:stop], size)

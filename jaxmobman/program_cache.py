@@ -2,9 +2,11 @@
 
 JAX's persistent compilation cache (:mod:`jaxmobman.compile_cache`) skips XLA's compilation, but a
 program is still traced and lowered in Python before the cache is read: about 0.6 s for the
-kinematic sweep and 3.7 s for the MJX one on this machine. A sweep's chunk program is therefore
-exported once (``jax.export``, StableHLO) into ``<compilation cache>/programs/`` and loaded from
-there on the next run, which then only reads the compiled program.
+kinematic sweep, 3.7 s for the MJX one and about 3 s for the gradient of the tuning loss on this
+machine. A sweep's chunk program, the scenario generator and the tuning's programs (gradient,
+population losses, validation) are therefore exported once (``jax.export``, StableHLO) into
+``<compilation cache>/programs/`` and loaded from there on the next run, which then only reads
+the compiled program. Within a process, a program loaded once is the same function afterwards.
 
 An entry is found by a key of everything the traced program depends on: this package's source
 (every ``.py`` file of ``jaxmobman``), the versions of JAX, MuJoCo and MJX, the backend, the JAX
@@ -131,9 +133,21 @@ def load_or_export(name: str, static: tuple, fn: Callable, args: tuple, out_tree
     entry = None if where is None else key(name, static, args)
     if entry is None:
         return fn
+    path = where / f"{entry}.stablehlo"
+    kept = _LOADED.get(path)
+    if kept is None:
+        kept = _LOADED[path] = _load_or_export(path, fn, args, out_tree)
+    return kept
+
+
+#: The programs this process has loaded or exported, by their entry's path: a program called again
+#: (every validation of a tuning run, say) is the same jitted function, compiled once per device.
+_LOADED: dict[Path, Callable] = {}
+
+
+def _load_or_export(path: Path, fn: Callable, args: tuple, out_tree) -> Callable:
     from jax import export
 
-    path = where / f"{entry}.stablehlo"
     exported = None
     if path.exists():
         try:

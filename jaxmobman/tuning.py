@@ -76,7 +76,7 @@ from jaxmobman.closed_loop import Trajectory, _rollout, map_chunks
 from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.controllers.paper import PaperController
-from jaxmobman.metrics import TRACKING_TOLERANCE, scenario_metrics, summarize
+from jaxmobman.metrics import TRACKING_TOLERANCE, Metrics, scenario_metrics, summarize
 from jaxmobman.plants import MJX_MAX_TANGENT_BATCH, KinematicPlant
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
@@ -423,16 +423,42 @@ def _split(tree: Any, parts: int) -> list:
     return [jax.tree.map(lambda x, i=i: x[i * step : (i + 1) * step], tree) for i in range(parts)]
 
 
+@functools.lru_cache(maxsize=32)
+def _bound(fn: Callable, problem: Problem) -> Callable:
+    """``fn(problem, ...)`` with ``problem`` bound, jitted (one function object per pair)."""
+    return jax.jit(functools.partial(fn, problem))
+
+
+def _kept(name: str, fn: Callable, problem: Problem, args: tuple, out_tree) -> Callable:
+    """``fn(problem, *args)``'s program, kept in the program cache
+    (:func:`jaxmobman.program_cache.load_or_export`), so that a warm run loads it instead of
+    tracing it again (about 3 s for the gradient of the default problem here); the C MuJoCo tier's
+    programs (host callbacks) are traced as before."""
+    bound = _bound(fn, problem)
+    if problem.tier == "mujoco":
+        return bound
+    from jaxmobman import program_cache
+
+    return program_cache.load_or_export(name, (problem,), bound, args, out_tree)
+
+
+def _gradient_program(problem: Problem, args: tuple) -> Callable:
+    """:func:`loss_and_grad` of ``problem`` on ``args = (robot, base, theta, scenarios)``, kept."""
+    return _kept("gradient", loss_and_grad, problem, args, jax.tree.structure((0, args[2])))
+
+
 def split_loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, parts: int):
     """:func:`loss_and_grad` of the batch cut into ``parts`` equal slices spread over the local
     devices (concurrently), then averaged. The cut does not depend on the device count, so
-    neither do the results; with one device the slices run one after the other."""
+    neither do the results; with one device the slices run one after the other. The program is
+    kept in the program cache (a warm run does not trace it)."""
     devices = problem.chunking()[1] or jax.local_devices()
     if parts == 1:
-        return loss_and_grad(problem, robot, base, theta, scenarios)
+        return _gradient_program(problem, (robot, base, theta, scenarios))(robot, base, theta, scenarios)
     pieces = [jax.device_put(s, devices[i % len(devices)]) for i, s in enumerate(_split(scenarios, parts))]
     thetas = [jax.device_put(theta, devices[i % len(devices)]) for i in range(parts)]
-    results = [loss_and_grad(problem, robot, base, th, s) for th, s in zip(thetas, pieces)]
+    program = _gradient_program(problem, (robot, base, thetas[0], pieces[0]))
+    results = [program(robot, base, th, s) for th, s in zip(thetas, pieces)]
     results = jax.device_get(results)
     loss = sum(r[0] for r in results) / parts
     grad = jax.tree.map(lambda *g: sum(g) / parts, *(r[1] for r in results))
@@ -446,10 +472,12 @@ def split_population_loss(problem, robot, base, thetas: dict, scenarios: Scenari
     n = jax.tree.leaves(thetas)[0].shape[0]
     devices = problem.chunking()[1] or jax.local_devices()
     if parts == 1 or n % parts or len(devices) == 1:
-        return np.asarray(population_loss(problem, robot, base, thetas, scenarios))
+        program = _kept("population", population_loss, problem, (robot, base, thetas, scenarios), jax.tree.structure(0))
+        return np.asarray(program(robot, base, thetas, scenarios))
     pieces = [jax.device_put(th, devices[i % len(devices)]) for i, th in enumerate(_split(thetas, parts))]
     batches = [jax.device_put(scenarios, devices[i % len(devices)]) for i in range(parts)]
-    results = [population_loss(problem, robot, base, th, sc) for th, sc in zip(pieces, batches)]
+    program = _kept("population", population_loss, problem, (robot, base, pieces[0], batches[0]), jax.tree.structure(0))
+    results = [program(robot, base, th, sc) for th, sc in zip(pieces, batches)]
     return np.concatenate([np.asarray(r) for r in results])
 
 
@@ -474,7 +502,10 @@ def evaluate_with_metrics(problem: Problem, robot: Robot, gains: Gains, scenario
     """``(summary, metrics)``: :func:`evaluate`'s summary and every scenario's metrics (NumPy)."""
     size, devices = problem.chunking(chunk_size)
     fn = _validation_fn(problem, scenarios.dt)
-    metrics, losses = map_chunks(fn, scenarios, size, shared=(robot, gains), devices=devices)
+    # The traced program is kept in the program cache (not the C MuJoCo tier's: host callbacks).
+    tree = jax.tree.structure((Metrics(*([0] * len(Metrics._fields))), 0))
+    program = None if problem.tier == "mujoco" else ("validation", (problem, scenarios.dt), tree)
+    metrics, losses = map_chunks(fn, scenarios, size, shared=(robot, gains), devices=devices, program=program)
     summary = summarize(metrics, constraint_names(problem.exact_controller))
     summary["loss"] = float(np.mean(losses))
     return summary, metrics

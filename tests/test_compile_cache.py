@@ -4,6 +4,7 @@ the same bits; two processes share one folder; it can be turned off."""
 import json
 
 import numpy as np
+import pytest
 from cli_helpers import finish, start
 
 from jaxmobman.sweep import load_sweep
@@ -79,13 +80,13 @@ def test_a_traced_program_is_kept_and_loaded_without_tracing_again(tmp_path, mon
     first = program_cache.load_or_export("sweep", static, fn, args, tree)(*args)
     (entry,) = (tmp_path / program_cache.FOLDER).iterdir()
 
-    real_export, exports = jax.export.export, []
-
-    def counted(*a, **k):
-        exports.append(1)
-        return real_export(*a, **k)
-
-    monkeypatch.setattr(jax.export, "export", counted)
+    exports = _count_exports(monkeypatch)
+    # Called again in this process, it is the same program; in a new process (the memo cleared)
+    # it is read from the folder.
+    assert program_cache.load_or_export("sweep", static, fn, args, tree) is program_cache.load_or_export(
+        "sweep", static, fn, args, tree
+    )
+    program_cache._LOADED.clear()
     again = program_cache.load_or_export("sweep", static, fn, args, tree)(*args)
     assert exports == []  # loaded, not traced
     for a, b, c in zip(jax.tree.leaves(first), jax.tree.leaves(again), jax.tree.leaves(fn(*args))):
@@ -95,6 +96,7 @@ def test_a_traced_program_is_kept_and_loaded_without_tracing_again(tmp_path, mon
     other = (jm.KinematicPlant(substeps=4), *static[1:])
     assert program_cache.key("sweep", other, args) != program_cache.key("sweep", static, args)
     entry.write_bytes(entry.read_bytes()[:100])
+    program_cache._LOADED.clear()
     mended = program_cache.load_or_export("sweep", static, fn, args, tree)(*args)
     assert exports == [1]
     np.testing.assert_array_equal(jax.tree.leaves(mended)[0], jax.tree.leaves(first)[0])
@@ -113,3 +115,66 @@ def test_a_configuration_is_described_exactly_or_not_at_all():
         pass
 
     assert describe((jm.PaperController(), Foreign())) is None
+
+
+def _count_exports(monkeypatch):
+    import jax
+
+    real_export, exports = jax.export.export, []
+
+    def counted(*a, **k):
+        exports.append(1)
+        return real_export(*a, **k)
+
+    monkeypatch.setattr(jax.export, "export", counted)
+    return exports
+
+
+@pytest.mark.slow
+def test_the_tuning_validation_program_is_kept_and_gives_the_traced_bits(tmp_path, monkeypatch):
+    import jax
+
+    import jaxmobman as jm
+    from jaxmobman import program_cache
+    from jaxmobman import tuning as tu
+
+    robot, gains = jm.Robot(), jm.Gains()
+    scenarios = jm.random_scenarios(jax.random.key(5), 6, jm.GeneratorConfig(horizon=40), robot)
+    problem = tu.Problem(loss=tu.LossConfig(w_speed=0.7))  # a problem no other test evaluates
+    traced, traced_metrics = tu.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
+    monkeypatch.setattr(program_cache, "folder", lambda: tmp_path / program_cache.FOLDER)
+    kept, kept_metrics = tu.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
+    assert [p.name.split("-")[0] for p in (tmp_path / program_cache.FOLDER).iterdir()] == ["validation"]
+    program_cache._LOADED.clear()  # as in a new process
+    exports = _count_exports(monkeypatch)
+    loaded, loaded_metrics = tu.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
+    assert exports == []  # loaded, not traced
+    assert traced == kept == loaded
+    for field in traced_metrics._fields:
+        a = getattr(traced_metrics, field)
+        np.testing.assert_array_equal(a, getattr(kept_metrics, field), err_msg=field)
+        np.testing.assert_array_equal(a, getattr(loaded_metrics, field), err_msg=field)
+
+
+@pytest.mark.slow
+def test_the_tuning_gradient_program_is_kept_and_gives_the_traced_bits(tmp_path, monkeypatch):
+    import jax
+
+    import jaxmobman as jm
+    from jaxmobman import program_cache
+    from jaxmobman import tuning as tu
+
+    robot, base = jm.Robot(), jm.Gains()
+    scenarios = jm.random_scenarios(jax.random.key(6), 4, jm.GeneratorConfig(horizon=30), robot)
+    problem = tu.Problem(loss=tu.LossConfig(w_speed=0.7))
+    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    traced = tu.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
+    monkeypatch.setattr(program_cache, "folder", lambda: tmp_path / program_cache.FOLDER)
+    kept = tu.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
+    program_cache._LOADED.clear()
+    exports = _count_exports(monkeypatch)
+    loaded = tu.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
+    assert exports == []
+    for a, b, c in zip(jax.tree.leaves(traced), jax.tree.leaves(kept), jax.tree.leaves(loaded)):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
