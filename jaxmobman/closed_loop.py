@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 import threading
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
@@ -259,24 +259,7 @@ def chunk_runner(
             name, static, out_tree = program
             batched = program_cache.load_or_export(name, static, batched, example, out_tree)
 
-        def compile_on(device):
-            leaves, tree = jax.tree.flatten(example)
-            known = (batched, device, tree, tuple((np.shape(x), np.dtype(x.dtype)) for x in leaves))
-            with _COMPILED_LOCK:
-                compiled = _COMPILED.pop(known, None)  # re-inserted below: the most recent last
-            if compiled is None:
-                sharding = jax.sharding.SingleDeviceSharding(device)
-                specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding), example)
-                compiled = batched.lower(*specs).compile()
-            with _COMPILED_LOCK:
-                _COMPILED[known] = compiled
-                while len(_COMPILED) > _COMPILED_KEPT:
-                    del _COMPILED[next(iter(_COMPILED))]
-            return compiled
-
-        pool = ThreadPoolExecutor(len(devices))
-        compiling.extend(pool.submit(compile_on, d) for d in devices)
-        pool.shutdown(wait=False)
+        compiling.extend(compile_on_devices(batched, example, devices))
 
     if example is not None:
         start(example)
@@ -307,11 +290,40 @@ def chunk_runner(
     return run
 
 
-#: Chunk programs compiled in this process, by (program, device, argument shapes): a runner made
-#: again for the same work (each validation of a tuning run) does not read the compilation cache again.
+#: Programs compiled ahead of time in this process, by (program, device, argument shapes), the
+#: most recently used last: a runner made again for the same work (each validation of a tuning run)
+#: does not read the compilation cache again.
 _COMPILED: dict = {}
 _COMPILED_KEPT = 64
 _COMPILED_LOCK = threading.Lock()
+
+
+def compile_for(fn: Callable, example: tuple, device) -> Any:
+    """The jitted ``fn`` compiled (or loaded from the caches) for arguments shaped as ``example``
+    (arrays or ``jax.ShapeDtypeStruct``) on ``device``; remembered for the rest of the process.
+    The compiled program takes arguments placed on ``device``."""
+    leaves, tree = jax.tree.flatten(example)
+    known = (fn, device, tree, tuple((np.shape(x), np.dtype(x.dtype)) for x in leaves))
+    with _COMPILED_LOCK:
+        compiled = _COMPILED.pop(known, None)  # re-inserted below: the most recent last
+    if compiled is None:
+        sharding = jax.sharding.SingleDeviceSharding(device)
+        specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding), example)
+        compiled = fn.lower(*specs).compile()
+    with _COMPILED_LOCK:
+        _COMPILED[known] = compiled
+        while len(_COMPILED) > _COMPILED_KEPT:
+            del _COMPILED[next(iter(_COMPILED))]
+    return compiled
+
+
+def compile_on_devices(fn: Callable, example: tuple, devices: list) -> list[Future]:
+    """Futures of :func:`compile_for` on each of ``devices``, each on a thread of its own: the
+    compilations (or the loads from the caches) of the devices run at once, in the background."""
+    pool = ThreadPoolExecutor(len(devices))
+    futures = [pool.submit(compile_for, fn, example, d) for d in devices]
+    pool.shutdown(wait=False)
+    return futures
 
 
 @functools.lru_cache(maxsize=32)

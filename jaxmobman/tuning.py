@@ -72,7 +72,7 @@ import numpy as np
 import optax
 
 from jaxmobman._util import atomic_write, ordered_mean, ordered_sum, safe_norm, write_json
-from jaxmobman.closed_loop import Trajectory, _rollout, map_chunks
+from jaxmobman.closed_loop import Trajectory, _rollout, compile_on_devices, map_chunks
 from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.controllers.paper import PaperController
@@ -455,10 +455,12 @@ def split_loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict
     devices = problem.chunking()[1] or jax.local_devices()
     if parts == 1:
         return _gradient_program(problem, (robot, base, theta, scenarios))(robot, base, theta, scenarios)
-    pieces = [jax.device_put(s, devices[i % len(devices)]) for i, s in enumerate(_split(scenarios, parts))]
-    thetas = [jax.device_put(theta, devices[i % len(devices)]) for i in range(parts)]
-    program = _gradient_program(problem, (robot, base, thetas[0], pieces[0]))
-    results = [program(robot, base, th, s) for th, s in zip(thetas, pieces)]
+    slots = [devices[i % len(devices)] for i in range(parts)]
+    pieces = [jax.device_put((robot, base, theta, s), d) for s, d in zip(_split(scenarios, parts), slots)]
+    used = slots[: len(devices)]
+    # Compiled (or loaded from the caches) for every device at once, each on a thread of its own.
+    compiled = [f.result() for f in compile_on_devices(_gradient_program(problem, pieces[0]), pieces[0], used)]
+    results = [compiled[i % len(devices)](*args) for i, args in enumerate(pieces)]
     results = jax.device_get(results)
     loss = sum(r[0] for r in results) / parts
     grad = jax.tree.map(lambda *g: sum(g) / parts, *(r[1] for r in results))
