@@ -6,13 +6,18 @@ forward loss over N scenarios, ``jax.value_and_grad`` of it through the checkpoi
 ``jaxmobman tune`` uses), through the plain scan, and in forward mode (one tangent per tuned
 number, what ``jaxmobman tune --tier mjx`` uses; ``--tier mjx`` here measures that one and MJX's
 forward pass). Memory is XLA's own account of each compiled program (``memory_analysis()``:
-temporaries plus arguments and outputs); compile time apart.
+temporaries plus arguments and outputs); compile time apart. Beside each, what XLA's fusion
+recomputes: the elementwise operations a control step executes (the forward and the reverse
+scan) against the distinct ones before the fusion pass (``profile_sweep.recomputation``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,12 +34,16 @@ def _mb(compiled) -> float | None:
     return total / 2**20
 
 
-def run(n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print, tier: str = "kinematic") -> dict:
+def run(
+    n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print, tier: str = "kinematic", dump: str | None = None
+) -> dict:
+    """The record; ``dump``: XLA's dump folder of the fusion pass, as in ``profile_sweep.run``."""
     import dataclasses
 
     import jax
 
     import jaxmobman as jm
+    from benchmarks.profile_sweep import _before_fusion, recomputation
     from jaxmobman import tuning as tu
     from jaxmobman.plants import make_plant
     from jaxmobman.scenario import GeneratorConfig
@@ -44,27 +53,32 @@ def run(n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print, tier: s
     theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
     problem = tu.Problem(plant=make_plant(tier, robot))
     plain = dataclasses.replace(problem, checkpoint=False)
-    programs = {"forward": jax.jit(lambda th, sc: tu.batch_loss(plain, robot, base, th, sc))}
+    programs = {"forward": lambda th, sc: tu.batch_loss(plain, robot, base, th, sc)}
     if tier == "kinematic":  # reverse mode (MJX's solver loop has none)
-        programs["gradient_checkpointed"] = jax.jit(
-            jax.value_and_grad(lambda th, sc: tu.batch_loss(problem, robot, base, th, sc))
-        )
-        programs["gradient_plain"] = jax.jit(
-            jax.value_and_grad(lambda th, sc: tu.batch_loss(plain, robot, base, th, sc))
-        )
+        for name, p in (("gradient_checkpointed", problem), ("gradient_plain", plain)):
+            programs[name] = jax.value_and_grad(lambda th, sc, p=p: tu.batch_loss(p, robot, base, th, sc))
     # Forward mode: one tangent per tuned number, batched; no tape, so no checkpoint needed.
-    programs["gradient_forward_mode"] = jax.jit(
-        lambda th, sc: tu.forward_value_and_grad(lambda t: tu.batch_loss(plain, robot, base, t, sc), th)
+    programs["gradient_forward_mode"] = lambda th, sc: tu.forward_value_and_grad(
+        lambda t: tu.batch_loss(plain, robot, base, t, sc), th
     )
     record = {"benchmark": "gradient", "tier": tier, "n": n, "horizon": horizon, "dtype": "float32"}
     for name, fn in programs.items():
         t0 = time.perf_counter()
-        compiled = fn.lower(theta, batch).compile()
+        compiled = jax.jit(_named(fn, name)).lower(theta, batch).compile()
         compile_s = time.perf_counter() - t0
         jax.block_until_ready(compiled(theta, batch))
         best = min(_time(lambda c=compiled: jax.block_until_ready(c(theta, batch))) for _ in range(repeats))
         record[name] = {"s": best, "compile_s": compile_s, "memory_mb": _mb(compiled)}
         log(f"  {name}: {best:.2f} s (compile {compile_s:.1f} s), XLA memory {record[name]['memory_mb']:.0f} MB")
+        before = None if dump is None else _before_fusion(dump, compiled.as_text())
+        if before is not None:  # what XLA's fusion recomputes, per control step (forward and reverse scans)
+            ops = recomputation(before, compiled.as_text(), make_plant(tier, robot).substeps, every_loop=True)
+            record[name]["ops_per_step_executed"] = ops["ops_per_step_executed"]
+            record[name]["ops_per_step_distinct"] = ops["ops_per_step_distinct"]
+            log(
+                f"    elementwise operations per control step: {ops['ops_per_step_executed']:.0f} executed, "
+                f"{ops['ops_per_step_distinct']:.0f} distinct before fusion"
+            )
     f = record["forward"]["s"]
     record["ratio_forward_mode_gradient_vs_forward"] = record["gradient_forward_mode"]["s"] / f
     if tier != "kinematic":
@@ -82,6 +96,16 @@ def run(n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print, tier: s
         f"{record['memory_ratio_plain_vs_checkpointed']:.1f}x"
     )
     return record
+
+
+def _named(fn, name: str):
+    """``fn`` under ``name``, the name of its compiled module (found so in XLA's dump)."""
+
+    def named(*args):
+        return fn(*args)
+
+    named.__name__ = named.__qualname__ = name
+    return named
 
 
 def _time(fn) -> float:
@@ -108,7 +132,12 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) < 1:
             parser.error(f"--{name} = {getattr(args, name)}: expected an integer >= 1")
     print(f"gradient benchmark: {args.tier} tier, N = {args.n}, T = {args.horizon}, float32, one device")
-    record = run(args.n, args.horizon, args.repeats, tier=args.tier)
+    dump = tempfile.mkdtemp(prefix="gradient_hlo_")
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_dump_to={dump} --xla_dump_hlo_pass_re=^fusion$"
+    try:
+        record = run(args.n, args.horizon, args.repeats, tier=args.tier, dump=dump)
+    finally:
+        shutil.rmtree(dump, ignore_errors=True)
     from jaxmobman._util import write_json
 
     out = Path(args.out)

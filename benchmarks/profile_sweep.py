@@ -8,7 +8,10 @@ chunk (``n`` scenarios, the default chunk of 256 over two devices gives 128):
 1. **What XLA made of it** (the optimised HLO of the compiled program): the kernels (fusions and
    other thunks) the scan body runs per control step, the inner actuator loop counted once per
    substep, and the transcendental operations per step (sine, cosine, exponentials, logarithms,
-   square roots, divisions), each an elementwise loop over the scenarios.
+   square roots, divisions), each an elementwise loop over the scenarios; and **what it
+   recomputes**: the elementwise operations a step executes in its kernels against the distinct
+   operations of the step just before the fusion pass (XLA's dump of that pass, which the script
+   asks for), by part of the step.
 2. **Where the time goes**: every function of the controller, constraint, plant and kinematics
    modules is wrapped in a ``jax.named_scope`` while the program is traced (this script only; the
    compiled code is the same), the program runs once under ``jax.profiler``, and the kernels'
@@ -30,6 +33,7 @@ import importlib
 import inspect
 import os
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -130,9 +134,6 @@ def hlo_counts(hlo: str, substeps: int) -> dict:
     """Kernels and transcendental operations per control step of the outer scan's body."""
     comps = _computations(hlo)
 
-    def body_of(line):
-        return re.search(r"body=%([^,\s]+)", line).group(1)
-
     def trip(line):
         found = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
         return int(found.group(1)) if found else None
@@ -145,7 +146,7 @@ def hlo_counts(hlo: str, substeps: int) -> dict:
                 continue
             if op == "while":
                 n = trip(line) or substeps
-                total += count(body_of(line), weight * n)
+                total += count(_body_of(line), weight * n)
                 continue
             if op in ("fusion", "call"):
                 callee = re.search(r"(calls|to_apply)=%([^,\s]+)", line).group(2)
@@ -160,14 +161,80 @@ def hlo_counts(hlo: str, substeps: int) -> dict:
                 total[op] += weight
         return total
 
-    # The outer scan: the while loop of the entry computation with the longest body.
-    whiles = [line for name in comps for line in comps[name] if _op(line) == "while"]
-    bodies = {body_of(line) for line in whiles}
-    inner = {body_of(line) for name in bodies for line in comps[name] if _op(line) == "while"}
-    outer = [b for b in bodies if b not in inner]
-    body = max(outer, key=lambda b: len(comps[b]))
-    counts = count(body)
+    counts = count(_step_body(comps))
     return {"kernels_per_step": counts.pop("kernels", 0), "transcendentals_per_step": dict(counts)}
+
+
+def _body_of(line: str) -> str:
+    return re.search(r"body=%([^,\s]+)", line).group(1)
+
+
+def _step_body(comps: dict[str, list[str]]) -> str:
+    """The computation of one control step: of the loops not nested in another, the longest body
+    (the scan of the last, shorter block of steps; the full blocks' step loop is nested in the
+    blocks' loop)."""
+    return max(_top_loops(comps), key=lambda b: len(comps[b]))
+
+
+def _top_loops(comps: dict[str, list[str]]) -> list[str]:
+    """The bodies of the loops not nested in another loop."""
+    whiles = [line for name in comps for line in comps[name] if _op(line) == "while"]
+    bodies = {_body_of(line) for line in whiles}
+    inner = {_body_of(line) for name in bodies for line in comps[name] if _op(line) == "while"}
+    return sorted(b for b in bodies if b not in inner)
+
+
+#: HLO operations that move or name data rather than compute (not counted as arithmetic).
+_NOT_ARITHMETIC = ("parameter", "constant", "get-tuple-element", "tuple", "bitcast", "broadcast", "reshape", "copy")
+
+
+def recomputation(before_fusion: str, optimised: str, substeps: int, every_loop: bool = False) -> dict:
+    """What XLA's fusion recomputes: the elementwise operations a control step executes (every
+    fused kernel's operations, the actuator loop counted once per substep) against the distinct
+    operations of the same step just before the fusion pass, in all and by part of the step (the
+    outermost named scope below a step, as for the time shares). ``every_loop``: the step is the
+    body of every loop not nested in another, summed (a gradient's forward and reverse scans, each
+    over every control step)."""
+
+    def tally(hlo: str) -> collections.Counter:
+        comps = _computations(hlo)
+        total = collections.Counter()
+
+        def count(name, weight):
+            for line in comps[name]:
+                op = _op(line)
+                if op == "while":
+                    found = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+                    count(_body_of(line), weight * (int(found.group(1)) if found else substeps))
+                elif op in ("fusion", "call"):
+                    count(re.search(r"(calls|to_apply)=%([^,\s]+)", line).group(2), weight)
+                elif op is not None and op not in _NOT_ARITHMETIC:
+                    found = re.search(r'op_name="([^"]+)"', line)
+                    scopes = found.group(1).split("/") if found else []
+                    total[_part([s[len(_PREFIX) :] for s in scopes if s.startswith(_PREFIX)])] += weight
+
+        for body in _top_loops(comps) if every_loop else [_step_body(comps)]:
+            count(body, 1)
+        return total
+
+    executed, distinct = tally(optimised), tally(before_fusion)
+    return {
+        "ops_per_step_executed": sum(executed.values()),
+        "ops_per_step_distinct": sum(distinct.values()),
+        "ops_by_part": {k: [executed[k], distinct.get(k, 0)] for k, _ in executed.most_common()},
+    }
+
+
+def _part(path: list[str]) -> str:
+    """The part of the step a kernel or an operation of scopes ``path`` belongs to: the outermost
+    scope below a step (the law's parts, the plant's loop)."""
+    inner = [s for s in path if not s.endswith((".step", ".law_terms"))]
+    if path:
+        return inner[0] if inner else path[0]
+    return OUTSIDE
+
+
+OUTSIDE = "(outside the law: carries, trajectory, metrics)"
 
 
 def _profile(compiled, args, n: int, horizon: int, hlo: str) -> dict:
@@ -197,14 +264,9 @@ def _profile(compiled, args, n: int, horizon: int, hlo: str) -> dict:
                     continue
                 events += 1
                 path = scopes.get(event.name, [])
-                # The outermost scope below a step (the law's parts, the plant's loop).
-                inner = [s for s in path if not s.endswith((".step", ".law_terms"))]
-                if path:
-                    by_part[inner[0] if inner else path[0]] += event.duration_ns
-                else:  # outside the law and the plant: the scan's carries and outputs, the metrics
-                    kind = re.sub(r"[._]\d+$", "", event.name)
-                    unscoped[kind] += event.duration_ns
-                    by_part["(outside the law: carries, trajectory, metrics)"] += event.duration_ns
+                by_part[_part(path)] += event.duration_ns
+                if not path:  # outside the law and the plant: the scan's carries and outputs, the metrics
+                    unscoped[re.sub(r"[._]\d+$", "", event.name)] += event.duration_ns
     total = sum(by_part.values())
     return {
         "profiled_wall_s": wall,
@@ -225,7 +287,19 @@ def _rate(compiled, args, steps: int, repeats: int) -> float:
     return steps / min(best)
 
 
-def run(controller: str = "paper", n: int = 128, horizon: int = 500, repeats: int = 3, log=print) -> dict:
+def _before_fusion(dump: str, hlo: str) -> str | None:
+    """The program ``hlo``'s module just before XLA's fusion pass, from the dump folder ``dump``."""
+    name = re.match(r"HloModule (\S+?),", hlo).group(1)
+    found = sorted(glob.glob(os.path.join(dump, f"module_*.{name}.*before_fusion.txt")))
+    return Path(found[-1]).read_text() if found else None
+
+
+def run(
+    controller: str = "paper", n: int = 128, horizon: int = 500, repeats: int = 3, log=print, dump: str | None = None
+) -> dict:
+    """The record; ``dump``: the folder XLA dumps the HLO of every pass named ``fusion`` into
+    (``XLA_FLAGS=--xla_dump_to=DIR --xla_dump_hlo_pass_re=^fusion$``, as :func:`main` sets), for
+    :func:`recomputation`; None leaves that part out."""
     install_scopes()
     import jax
 
@@ -254,6 +328,9 @@ def run(controller: str = "paper", n: int = 128, horizon: int = 500, repeats: in
         "compile_s": compile_s,
         **hlo_counts(hlo, plant.substeps),
     }
+    before = None if dump is None else _before_fusion(dump, hlo)
+    if before is not None:
+        record.update(recomputation(before, hlo, plant.substeps))
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     record["steps_per_s_free"] = _rate(compiled, args, n * horizon, repeats)
     if len(cores) > 1:
@@ -279,6 +356,14 @@ def format_record(r: dict) -> str:
         "share of kernel time by part of the step:",
     ]
     lines += [f"  {share:6.1%}  {part}" for part, share in list(r["share_by_part"].items())[:20]]
+    if "ops_per_step_executed" in r:
+        executed, distinct = r["ops_per_step_executed"], r["ops_per_step_distinct"]
+        lines.append(
+            f"elementwise operations per control step: {executed:.0f} executed, {distinct:.0f} distinct before "
+            f"fusion ({executed / distinct:.2f}x: recomputed in the kernels that read them); most recomputed:"
+        )
+        parts = sorted(r["ops_by_part"].items(), key=lambda kv: kv[1][1] - kv[1][0])
+        lines += [f"  {e:7.0f} executed, {d:6.0f} distinct  {part}" for part, (e, d) in parts[:8]]
     lines.append(
         "outside the law, by kernel: " + ", ".join(f"{k} {v:.1%}" for k, v in r["outside_the_law_by_kernel"].items())
     )
@@ -295,15 +380,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=_positive_int("--repeats"), default=3)
     parser.add_argument("--out", default="runs/profile_sweep.json")
     args = parser.parse_args(argv)
+    dump = tempfile.mkdtemp(prefix="profile_sweep_hlo_")
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_enable_xprof_traceme" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_enable_xprof_traceme=true".strip()
+        flags += " --xla_cpu_enable_xprof_traceme=true"
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_dump_to={dump} --xla_dump_hlo_pass_re=^fusion$".strip()
     configure_host_devices(1)
     from jaxmobman.controllers import CONTROLLERS
 
     if args.controller not in CONTROLLERS:
         parser.error(f"--controller = {args.controller!r}: expected one of {sorted(CONTROLLERS)}")
-    record = run(args.controller, args.n, args.horizon, args.repeats)
+    try:
+        record = run(args.controller, args.n, args.horizon, args.repeats, dump=dump)
+    finally:
+        shutil.rmtree(dump, ignore_errors=True)
     from jaxmobman._util import write_json
 
     out = Path(args.out)
