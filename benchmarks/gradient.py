@@ -72,7 +72,7 @@ def run(
         log(f"  {name}: {best:.2f} s (compile {compile_s:.1f} s), XLA memory {record[name]['memory_mb']:.0f} MB")
         before = None if dump is None else _before_fusion(dump, compiled.as_text())
         if before is not None:  # what XLA's fusion recomputes, per control step (forward and reverse scans)
-            ops = recomputation(before, compiled.as_text(), make_plant(tier, robot).substeps, every_loop=True)
+            ops = recomputation(before, compiled.as_text(), make_plant(tier, robot).substeps, n, every_loop=True)
             record[name]["ops_per_step_executed"] = ops["ops_per_step_executed"]
             record[name]["ops_per_step_distinct"] = ops["ops_per_step_distinct"]
             log(

@@ -31,6 +31,7 @@ import functools
 import glob
 import importlib
 import inspect
+import math
 import os
 import re
 import shutil
@@ -184,17 +185,48 @@ def _top_loops(comps: dict[str, list[str]]) -> list[str]:
     return sorted(b for b in bodies if b not in inner)
 
 
-#: HLO operations that move or name data rather than compute (not counted as arithmetic).
-_NOT_ARITHMETIC = ("parameter", "constant", "get-tuple-element", "tuple", "bitcast", "broadcast", "reshape", "copy")
+#: The elementwise arithmetic of HLO that :func:`recomputation` counts (not the operations that
+#: move data: slices, concatenations, updates of the stacked rows, copies).
+ELEMENTWISE = (
+    *TRANSCENDENTAL,
+    "add",
+    "subtract",
+    "multiply",
+    "negate",
+    "abs",
+    "sign",
+    "maximum",
+    "minimum",
+    "clamp",
+    "compare",
+    "select",
+    "and",
+    "or",
+    "xor",
+    "not",
+    "convert",
+    "floor",
+    "ceil",
+    "round-nearest-even",
+    "round-nearest-afz",
+    "remainder",
+    "is-finite",
+)
 
 
-def recomputation(before_fusion: str, optimised: str, substeps: int, every_loop: bool = False) -> dict:
-    """What XLA's fusion recomputes: the elementwise operations a control step executes (every
-    fused kernel's operations, the actuator loop counted once per substep) against the distinct
-    operations of the same step just before the fusion pass, in all and by part of the step (the
-    outermost named scope below a step, as for the time shares). ``every_loop``: the step is the
-    body of every loop not nested in another, summed (a gradient's forward and reverse scans, each
-    over every control step)."""
+def recomputation(before_fusion: str, optimised: str, substeps: int, n: int, every_loop: bool = False) -> dict:
+    """What XLA's fusion recomputes: the elementwise operations (:data:`ELEMENTWISE`) a control
+    step executes per scenario (every fused kernel's operations, each weighted by its elements
+    over the ``n`` scenarios, so an operation on a scenario's tangents of 7 numbers counts 7; the actuator loop
+    counted once per substep) against the distinct operations of the same step just before the
+    fusion pass, in all and by part of the step (the outermost named scope below a step, as for
+    the time shares). ``every_loop``: the step is the body of every loop not nested in another,
+    summed (a gradient's forward and reverse scans, each over every control step)."""
+
+    def elements(line: str) -> float:
+        found = re.search(r"= [a-z]+\d*\[([\d,]*)\]", line)
+        dims = [int(d) for d in found.group(1).split(",") if d] if found else []
+        return math.prod(dims) / n
 
     def tally(hlo: str) -> collections.Counter:
         comps = _computations(hlo)
@@ -208,10 +240,11 @@ def recomputation(before_fusion: str, optimised: str, substeps: int, every_loop:
                     count(_body_of(line), weight * (int(found.group(1)) if found else substeps))
                 elif op in ("fusion", "call"):
                     count(re.search(r"(calls|to_apply)=%([^,\s]+)", line).group(2), weight)
-                elif op is not None and op not in _NOT_ARITHMETIC:
+                elif op in ELEMENTWISE:
                     found = re.search(r'op_name="([^"]+)"', line)
                     scopes = found.group(1).split("/") if found else []
-                    total[_part([s[len(_PREFIX) :] for s in scopes if s.startswith(_PREFIX)])] += weight
+                    part = _part([s[len(_PREFIX) :] for s in scopes if s.startswith(_PREFIX)])
+                    total[part] += weight * elements(line)
 
         for body in _top_loops(comps) if every_loop else [_step_body(comps)]:
             count(body, 1)
@@ -330,7 +363,7 @@ def run(
     }
     before = None if dump is None else _before_fusion(dump, hlo)
     if before is not None:
-        record.update(recomputation(before, hlo, plant.substeps))
+        record.update(recomputation(before, hlo, plant.substeps, n))
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     record["steps_per_s_free"] = _rate(compiled, args, n * horizon, repeats)
     if len(cores) > 1:
