@@ -3,7 +3,8 @@ checkpointing (``python benchmarks/gradient.py [--n 1024 --horizon 2000 --out FI
 
 Measured in one process, float32, on one device (the train step is one program): the jitted
 forward loss over N scenarios, ``jax.value_and_grad`` of it through the checkpointed scan (what
-``jaxmobman tune`` uses), through the plain scan, and in forward mode (one tangent per tuned
+``jaxmobman tune`` uses; and without its cotangent fences, ``Problem.fence_cotangents``), through
+the plain scan, and in forward mode (one tangent per tuned
 number, what ``jaxmobman tune --tier mjx`` uses; ``--tier mjx`` here measures that one and MJX's
 forward pass). Memory is XLA's own account of each compiled program (``memory_analysis()``:
 temporaries plus arguments and outputs); compile time apart. Beside each, what XLA's fusion
@@ -55,7 +56,12 @@ def run(
     plain = dataclasses.replace(problem, checkpoint=False)
     programs = {"forward": lambda th, sc: tu.batch_loss(plain, robot, base, th, sc)}
     if tier == "kinematic":  # reverse mode (MJX's solver loop has none)
-        for name, p in (("gradient_checkpointed", problem), ("gradient_plain", plain)):
+        unfenced = dataclasses.replace(problem, fence_cotangents=False)
+        for name, p in (
+            ("gradient_checkpointed", problem),
+            ("gradient_checkpointed_unfenced", unfenced),
+            ("gradient_plain", plain),
+        ):
             programs[name] = jax.value_and_grad(lambda th, sc, p=p: tu.batch_loss(p, robot, base, th, sc))
     # Forward mode: one tangent per tuned number, batched; no tape, so no checkpoint needed.
     programs["gradient_forward_mode"] = lambda th, sc: tu.forward_value_and_grad(
@@ -85,12 +91,14 @@ def run(
         log(f"gradient / forward = {record['ratio_forward_mode_gradient_vs_forward']:.2f}x (forward mode)")
         return record
     record["ratio_gradient_vs_forward"] = record["gradient_checkpointed"]["s"] / f
+    record["ratio_unfenced_gradient_vs_forward"] = record["gradient_checkpointed_unfenced"]["s"] / f
     record["ratio_plain_gradient_vs_forward"] = record["gradient_plain"]["s"] / f
     record["memory_ratio_plain_vs_checkpointed"] = (
         record["gradient_plain"]["memory_mb"] / record["gradient_checkpointed"]["memory_mb"]
     )
     log(
-        f"gradient / forward = {record['ratio_gradient_vs_forward']:.2f}x checkpointed, "
+        f"gradient / forward = {record['ratio_gradient_vs_forward']:.2f}x checkpointed "
+        f"({record['ratio_unfenced_gradient_vs_forward']:.2f}x without the cotangent fences), "
         f"{record['ratio_plain_gradient_vs_forward']:.2f}x plain, "
         f"{record['ratio_forward_mode_gradient_vs_forward']:.2f}x forward mode; memory plain / checkpointed = "
         f"{record['memory_ratio_plain_vs_checkpointed']:.1f}x"

@@ -71,7 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxmobman._util import atomic_write, ordered_mean, ordered_sum, safe_norm, write_json
+from jaxmobman._util import atomic_write, cotangent_fences, ordered_mean, ordered_sum, safe_norm, write_json
 from jaxmobman.closed_loop import Trajectory, _rollout, compile_on_devices, map_chunks
 from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
@@ -329,6 +329,10 @@ class Problem:
     priority: tuple[int, ...] | None = PaperController.priority
     checkpoint: bool = True
     exact: Any = None  # the controller tuned (any jaxmobman.controllers.Controller); None: PaperController(priority)
+    #: In reverse mode, compute the cotangents of the pseudo-inverse's entries once
+    #: (:func:`jaxmobman._util.cotangent_fence`): the same gradient to rounding, about a fifth
+    #: faster on XLA's CPU backend (README, performance); False for the program without them.
+    fence_cotangents: bool = True
 
     def __post_init__(self):
         # Filled in, so Problem() and Problem(exact=PaperController()) are equal and share their
@@ -375,7 +379,12 @@ def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenari
             _rollout(problem.plant, problem.controller, robot, gains, sc, problem.checkpoint), problem.loss, robot
         )
 
-    return jnp.mean(jax.vmap(one)(scenarios))
+    if not problem.fence_cotangents:
+        return jnp.mean(jax.vmap(one)(scenarios))
+    # The fences' gate: the same for every scenario and known only when the program runs.
+    gate = jnp.all(jnp.isfinite(jax.flatten_util.ravel_pytree(theta)[0]))
+    with cotangent_fences(gate):
+        return jnp.mean(jax.vmap(one)(scenarios))
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -387,12 +396,15 @@ def loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict, scen
     if mode is None:
         raise ValueError(f"the {problem.tier} tier is not differentiable: {NOT_DIFFERENTIABLE}")
 
-    def loss(th):
+    def loss(th, problem=problem):
         return batch_loss(problem, robot, base, th, scenarios)
 
     if mode == "reverse":
         return jax.value_and_grad(loss)(theta)
-    return forward_value_and_grad(loss, theta)
+    # The cotangent fences serve reverse mode (in forward mode they measured no faster).
+    return forward_value_and_grad(
+        functools.partial(loss, problem=dataclasses.replace(problem, fence_cotangents=False)), theta
+    )
 
 
 def forward_value_and_grad(fn: Callable, theta: Any) -> tuple[jax.Array, Any]:

@@ -104,6 +104,61 @@ def test_no_nan_gradient_at_singular_or_touching_states():
         assert np.count_nonzero(flat) > 10  # the gains reach the loss
 
 
+def test_cotangent_fences_change_no_value_and_show_only_under_differentiation():
+    from jaxmobman._util import cotangent_fence, cotangent_fences
+
+    def f(x, gate=None):
+        def inner(x):
+            s, c = cotangent_fence((jnp.sin(x), jnp.cos(x)))
+            return jnp.sum(s * c + s**2)
+
+        if gate is None:
+            return inner(x)
+        with cotangent_fences(gate):
+            return inner(x)
+
+    def fenced(x):
+        return f(x, jnp.all(jnp.isfinite(x)))
+
+    x = jnp.linspace(0.1, 1.0, 5)
+    value, grad = jax.value_and_grad(f)(x)
+    f_value, f_grad = jax.value_and_grad(fenced)(x)
+    np.testing.assert_array_equal(value, f_value)
+    np.testing.assert_allclose(grad, f_grad, rtol=1e-6)
+    np.testing.assert_allclose(jax.jvp(f, (x,), (jnp.ones_like(x),))[1], jax.jvp(fenced, (x,), (jnp.ones_like(x),))[1])
+    # A conditional in the derivative's program only; outside cotangent_fences, nothing at all.
+    assert "cond[" in str(jax.make_jaxpr(jax.grad(fenced))(x))
+    assert "cond[" not in str(jax.make_jaxpr(fenced)(x))
+    assert "cond[" not in str(jax.make_jaxpr(jax.grad(f))(x))
+    # A false gate gives NaN tangents (the gate is "the parameters are finite").
+    assert np.all(np.isnan(jax.grad(lambda x: f(x, jnp.any(x > 10.0)))(x)))
+
+
+def test_the_tuning_gradient_fences_the_pseudo_inverse(key):
+    robot, base = jm.Robot(), jm.Gains()
+    batch = _batch(key, 2, 3)
+    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+
+    def conds(problem):
+        return str(jax.make_jaxpr(jax.grad(lambda th: tu.batch_loss(problem, robot, base, th, batch)))(theta)).count(
+            "cond["
+        )
+
+    assert conds(tu.Problem()) > conds(tu.Problem(fence_cotangents=False))
+
+
+@pytest.mark.slow
+def test_the_fenced_gradient_is_the_unfenced_one(x64, key):
+    robot, base = jm.Robot(), jm.Gains()
+    batch = _batch(key, 3, 40)
+    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    fenced = tu.loss_and_grad(tu.Problem(), robot, base, theta, batch)
+    unfenced = tu.loss_and_grad(tu.Problem(fence_cotangents=False), robot, base, theta, batch)
+    np.testing.assert_allclose(fenced[0], unfenced[0], rtol=1e-12)
+    for name in theta:
+        np.testing.assert_allclose(fenced[1][name], unfenced[1][name], rtol=1e-9, atol=1e-12, err_msg=name)
+
+
 @pytest.mark.slow
 def test_train_step_compiles_once(key):
     robot, base = jm.Robot(), jm.Gains()
