@@ -15,10 +15,7 @@ scan) against the distinct ones before the fusion pass (``profile_sweep.recomput
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -140,18 +137,13 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) < 1:
             parser.error(f"--{name} = {getattr(args, name)}: expected an integer >= 1")
     print(f"gradient benchmark: {args.tier} tier, N = {args.n}, T = {args.horizon}, float32, one device")
-    dump = tempfile.mkdtemp(prefix="gradient_hlo_")
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_dump_to={dump} --xla_dump_hlo_pass_re=^fusion$"
-    try:
-        record = run(args.n, args.horizon, args.repeats, tier=args.tier, dump=dump)
-    finally:
-        shutil.rmtree(dump, ignore_errors=True)
-    from jaxmobman._util import write_json
+    from benchmarks.profile_sweep import fusion_dump
 
-    out = Path(args.out)
-    write_json(out, record)
-    print(f"wrote {out}")
-    return 0
+    with fusion_dump() as dump:
+        record = run(args.n, args.horizon, args.repeats, tier=args.tier, dump=dump)
+    from benchmarks import write_record
+
+    return write_record(args.out, record)
 
 
 if __name__ == "__main__":

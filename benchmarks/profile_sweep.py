@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import functools
 import glob
 import importlib
@@ -320,6 +321,20 @@ def _rate(compiled, args, steps: int, repeats: int) -> float:
     return steps / min(best)
 
 
+@contextlib.contextmanager
+def fusion_dump():
+    """A temporary folder into which XLA dumps the HLO around its fusion pass (for
+    :func:`recomputation`), removed afterwards. Enter it before JAX's backend starts: XLA reads
+    ``XLA_FLAGS`` once."""
+    dump = tempfile.mkdtemp(prefix="fusion_hlo_")
+    flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_dump_to={dump} --xla_dump_hlo_pass_re=^fusion$".strip()
+    try:
+        yield dump
+    finally:
+        shutil.rmtree(dump, ignore_errors=True)
+
+
 def _before_fusion(dump: str, hlo: str) -> str | None:
     """The program ``hlo``'s module just before XLA's fusion pass, from the dump folder ``dump``."""
     name = re.match(r"HloModule (\S+?),", hlo).group(1)
@@ -413,26 +428,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=_positive_int("--repeats"), default=3)
     parser.add_argument("--out", default="runs/profile_sweep.json")
     args = parser.parse_args(argv)
-    dump = tempfile.mkdtemp(prefix="profile_sweep_hlo_")
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_enable_xprof_traceme" not in flags:
-        flags += " --xla_cpu_enable_xprof_traceme=true"
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_dump_to={dump} --xla_dump_hlo_pass_re=^fusion$".strip()
+    if "xla_cpu_enable_xprof_traceme" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_enable_xprof_traceme=true".strip()
     configure_host_devices(1)
     from jaxmobman.controllers import CONTROLLERS
 
     if args.controller not in CONTROLLERS:
         parser.error(f"--controller = {args.controller!r}: expected one of {sorted(CONTROLLERS)}")
-    try:
+    with fusion_dump() as dump:
         record = run(args.controller, args.n, args.horizon, args.repeats, dump=dump)
-    finally:
-        shutil.rmtree(dump, ignore_errors=True)
-    from jaxmobman._util import write_json
+    from benchmarks import write_record
 
-    out = Path(args.out)
-    write_json(out, record)
-    print(f"wrote {out}")
-    return 0
+    return write_record(args.out, record)
 
 
 if __name__ == "__main__":

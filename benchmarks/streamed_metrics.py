@@ -89,12 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     configure_host_devices()  # one device per core, as a sweep has (no compilation cache: compile times stay)
     record = run(args.n, args.horizon, args.chunk, args.repeats)
-    from jaxmobman._util import write_json
+    from benchmarks import write_record
 
-    out = Path(args.out)
-    write_json(out, record)
-    print(f"wrote {out}")
-    return 0
+    return write_record(args.out, record)
 
 
 if __name__ == "__main__":

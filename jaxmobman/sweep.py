@@ -30,7 +30,7 @@ from jaxmobman.control import Gains
 from jaxmobman.controllers import Controller, check_controller, constraint_names, controller_record
 from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import Metrics, format_summary, rollout_metrics, summarize
-from jaxmobman.plants import MJX_MAX_PER_DEVICE, make_plant
+from jaxmobman.plants import HOST_CALLBACK_TIERS, MJX_MAX_PER_DEVICE, make_plant
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import GeneratorConfig, Scenario, draw_program, key_parts, random_scenarios
 
@@ -194,7 +194,7 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     horizon = scenarios.horizon if scenarios is not None else config.generator.horizon
     # The traced chunk program is kept in the program cache (not the C MuJoCo tier's: host callbacks).
     metrics_tree = jax.tree.structure(Metrics(*([0] * len(Metrics._fields))))
-    program = None if config.tier == "mujoco" else ("sweep", (plant, controller, dt), metrics_tree)
+    program = None if config.tier in HOST_CALLBACK_TIERS else ("sweep", (plant, controller, dt), metrics_tree)
     per = size // (len(devices) if devices else jax.local_device_count())  # scenarios per device
     if scenarios is None:
         draw, one_slice = _slice_drawer(config, robot, per, devices or jax.local_devices())

@@ -55,6 +55,7 @@ same tier.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -77,7 +78,7 @@ from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
 from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import TRACKING_TOLERANCE, Metrics, scenario_metrics, summarize
-from jaxmobman.plants import MJX_MAX_TANGENT_BATCH, KinematicPlant
+from jaxmobman.plants import HOST_CALLBACK_TIERS, MJX_MAX_TANGENT_BATCH, KinematicPlant
 from jaxmobman.robot import Robot
 from jaxmobman.scenario import GeneratorConfig, Scenario, random_scenarios
 from jaxmobman.sweep import tier_chunking
@@ -379,11 +380,13 @@ def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenari
             _rollout(problem.plant, problem.controller, robot, gains, sc, problem.checkpoint), problem.loss, robot
         )
 
-    if not problem.fence_cotangents:
-        return jnp.mean(jax.vmap(one)(scenarios))
     # The fences' gate: the same for every scenario and known only when the program runs.
-    gate = jnp.all(jnp.isfinite(jax.flatten_util.ravel_pytree(theta)[0]))
-    with cotangent_fences(gate):
+    fences = (
+        cotangent_fences(jnp.all(jnp.isfinite(jax.flatten_util.ravel_pytree(theta)[0])))
+        if problem.fence_cotangents
+        else contextlib.nullcontext()
+    )
+    with fences:
         return jnp.mean(jax.vmap(one)(scenarios))
 
 
@@ -396,15 +399,11 @@ def loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict, scen
     if mode is None:
         raise ValueError(f"the {problem.tier} tier is not differentiable: {NOT_DIFFERENTIABLE}")
 
-    def loss(th, problem=problem):
-        return batch_loss(problem, robot, base, th, scenarios)
-
     if mode == "reverse":
-        return jax.value_and_grad(loss)(theta)
+        return jax.value_and_grad(lambda th: batch_loss(problem, robot, base, th, scenarios))(theta)
     # The cotangent fences serve reverse mode (in forward mode they measured no faster).
-    return forward_value_and_grad(
-        functools.partial(loss, problem=dataclasses.replace(problem, fence_cotangents=False)), theta
-    )
+    unfenced = dataclasses.replace(problem, fence_cotangents=False)
+    return forward_value_and_grad(lambda th: batch_loss(unfenced, robot, base, th, scenarios), theta)
 
 
 def forward_value_and_grad(fn: Callable, theta: Any) -> tuple[jax.Array, Any]:
@@ -447,7 +446,7 @@ def _kept(name: str, fn: Callable, problem: Problem, args: tuple, out_tree) -> C
     tracing it again (about 3 s for the gradient of the default problem here); the C MuJoCo tier's
     programs (host callbacks) are traced as before."""
     bound = _bound(fn, problem)
-    if problem.tier == "mujoco":
+    if problem.tier in HOST_CALLBACK_TIERS:
         return bound
     from jaxmobman import program_cache
 
@@ -518,7 +517,7 @@ def evaluate_with_metrics(problem: Problem, robot: Robot, gains: Gains, scenario
     fn = _validation_fn(problem, scenarios.dt)
     # The traced program is kept in the program cache (not the C MuJoCo tier's: host callbacks).
     tree = jax.tree.structure((Metrics(*([0] * len(Metrics._fields))), 0))
-    program = None if problem.tier == "mujoco" else ("validation", (problem, scenarios.dt), tree)
+    program = None if problem.tier in HOST_CALLBACK_TIERS else ("validation", (problem, scenarios.dt), tree)
     metrics, losses = map_chunks(fn, scenarios, size, shared=(robot, gains), devices=devices, program=program)
     summary = summarize(metrics, constraint_names(problem.exact_controller))
     summary["loss"] = float(np.mean(losses))

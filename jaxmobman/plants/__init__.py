@@ -23,6 +23,10 @@ from jaxmobman.robot import Robot
 #: The tier names, in the order the CLI lists them.
 TIERS = ("kinematic", "mjx", "mujoco")
 
+#: Tiers whose programs call back into Python (C MuJoCo's physics): ``jax.export`` cannot hold
+#: them, so their traced programs are not kept in the program cache.
+HOST_CALLBACK_TIERS = ("mujoco",)
+
 #: Most scenarios one MJX call takes per device (MJX on CPU stalled at 768 and more in one call).
 MJX_MAX_PER_DEVICE = 512
 
