@@ -54,10 +54,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-test", type=_positive_int("--n-test"), default=2048)
     parser.add_argument("--horizon", type=_positive_int("--horizon"), default=2000)
     parser.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10)
+    parser.add_argument(
+        "--clip-scenarios",
+        type=float,
+        default=0.0,
+        metavar="Q",
+        help="also run the gradient with each scenario's gradient clipped at the Q-quantile of its minibatch's "
+        "(grad_clip; default 0: not run)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if not args.budget_ratio > 0:
         parser.error(f"--budget-ratio = {args.budget_ratio}: expected > 0")
+    if not 0 <= args.clip_scenarios <= 1:
+        parser.error(f"--clip-scenarios = {args.clip_scenarios}: expected 0 (off) or a quantile in (0, 1]")
 
     from jaxmobman.cli import configure_runtime
 
@@ -91,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         horizon=args.horizon,
         validate_every=args.validate_every,
         progress=not args.no_progress,
+        clip_scenarios=args.clip_scenarios,
     )
     print(format_study(study))
     print(f"wrote {Path(args.out) / 'study.json'} and {Path(args.out) / 'study_curves.png'}")

@@ -262,6 +262,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="grad: after a validation worse than the best, go back to the best gains with half the step",
     )
     tn.add_argument(
+        "--clip-scenarios",
+        type=float,
+        default=0.0,
+        metavar="Q",
+        help="grad: clip each scenario's gradient at the Q-quantile of the minibatch's gradient norms before "
+        "averaging (0, the default: the gradient of the mean loss)",
+    )
+    tn.add_argument(
         "--tier",
         default="kinematic",
         choices=TIERS,
@@ -422,6 +430,7 @@ def _tune(parser, args) -> int:
             validate_every=args.validate_every,
             patience=args.patience,
             backtrack=args.backtrack,
+            clip_scenarios=args.clip_scenarios,
         )
     except ValueError as exc:
         parser.error(str(exc).replace("TuneConfig.", "--").replace("_", "-"))

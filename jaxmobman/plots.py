@@ -166,7 +166,13 @@ def _finish(fig, path):
     return fig
 
 
-_METHOD_COLOURS = {"grad": "tab:blue", "smoothed": "tab:green", "cmaes": "tab:red", "random": "tab:gray"}
+_METHOD_COLOURS = {
+    "grad": "tab:blue",
+    "grad_clip": "tab:purple",
+    "smoothed": "tab:green",
+    "cmaes": "tab:red",
+    "random": "tab:gray",
+}
 
 
 def tuning_curves_figure(histories: dict, path: str | Path | None = None):
@@ -178,7 +184,7 @@ def tuning_curves_figure(histories: dict, path: str | Path | None = None):
         x = np.array([r["rollouts"] for r in records], float)
         loss = np.array([r["val_loss"] for r in records])
         best = np.minimum.accumulate(loss)
-        colour = _METHOD_COLOURS.get(history["config"]["method"])
+        colour = _METHOD_COLOURS.get(label, _METHOD_COLOURS.get(history["config"]["method"]))
         ax1.plot(x, loss, ".", color=colour, alpha=0.35)
         ax1.plot(x, best, "-", color=colour, label=f"{label} (best so far)")
         success = np.array([r["val_success_rate"] for r in records])

@@ -42,8 +42,10 @@ long horizons (figures in :class:`LossConfig`). Evaluation always uses the exact
 
 **Optimisers.** :func:`tune` runs ``method="grad"`` (optax Adam with warm-up and cosine decay,
 gradient clipping, minibatches drawn from a training set, reverse mode through a checkpointed
-scan), ``"cmaes"`` (the ``cma`` library) or ``"random"`` (log-uniform search around the defaults),
-all on the same training and validation sets, and counts the scenario rollouts each spends.
+scan; with ``TuneConfig.clip_scenarios`` the mean of the minibatch's scenario gradients, each
+clipped at a quantile of their norms, :func:`clipped_mean`), ``"cmaes"`` (the ``cma`` library) or
+``"random"`` (log-uniform search around the defaults), all on the same training and validation
+sets, and counts the scenario rollouts each spends.
 
 **Tiers.** The rollouts run on :attr:`Problem.plant`, any plant of :mod:`jaxmobman.plants`: the
 kinematic tier (every method; reverse-mode gradients), MJX (every method; its gradients in forward
@@ -371,11 +373,15 @@ class Problem:
         return exact
 
 
-def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario) -> jax.Array:
-    """Mean surrogate loss of gains ``exp(theta)`` over a batch of scenarios."""
-    gains = theta_to_gains(base, theta)
+def scenario_losses(
+    problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, per_scenario: bool = False
+) -> jax.Array:
+    """Surrogate losses (N,) of the scenarios under gains ``exp(theta)``; with ``per_scenario``,
+    every leaf of ``theta`` has a leading scenario axis (each scenario its own gains, so that
+    reverse mode gives each scenario's gradient: :func:`loss_and_scenario_grads`)."""
 
-    def one(sc):
+    def one(th, sc):
+        gains = theta_to_gains(base, th)
         return scenario_loss(
             _rollout(problem.plant, problem.controller, robot, gains, sc, problem.checkpoint), problem.loss, robot
         )
@@ -387,7 +393,19 @@ def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenari
         else contextlib.nullcontext()
     )
     with fences:
-        return jnp.mean(jax.vmap(one)(scenarios))
+        return jax.vmap(one, in_axes=(0 if per_scenario else None, 0))(theta, scenarios)
+
+
+def batch_loss(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario) -> jax.Array:
+    """Mean surrogate loss of gains ``exp(theta)`` over a batch of scenarios."""
+    return jnp.mean(scenario_losses(problem, robot, base, theta, scenarios))
+
+
+def _require_gradient(problem: Problem) -> str:
+    mode = problem.gradient_mode
+    if mode is None:
+        raise ValueError(f"the {problem.tier} tier is not differentiable: {NOT_DIFFERENTIABLE}")
+    return mode
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -395,23 +413,61 @@ def loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict, scen
     """``(loss, d loss / d theta)`` of a batch (jitted; compiles once per batch shape), in the
     tier's :attr:`Problem.gradient_mode`: reverse mode, or forward mode with one tangent per
     tuned number (the tangents batched)."""
-    mode = problem.gradient_mode
-    if mode is None:
-        raise ValueError(f"the {problem.tier} tier is not differentiable: {NOT_DIFFERENTIABLE}")
-
-    if mode == "reverse":
+    if _require_gradient(problem) == "reverse":
         return jax.value_and_grad(lambda th: batch_loss(problem, robot, base, th, scenarios))(theta)
     # The cotangent fences serve reverse mode (in forward mode they measured no faster).
     unfenced = dataclasses.replace(problem, fence_cotangents=False)
     return forward_value_and_grad(lambda th: batch_loss(unfenced, robot, base, th, scenarios), theta)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def loss_and_scenario_grads(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario):
+    """``(losses (N,), gradients)``: each scenario's loss and its gradient with respect to
+    ``theta`` (every leaf with a leading scenario axis), in the tier's gradient mode. Their mean
+    is :func:`loss_and_grad`'s gradient, to rounding; :func:`clipped_mean` bounds each one."""
+    n = scenarios.batch_size
+    if _require_gradient(problem) == "reverse":
+        # Each scenario its own copy of the gains: the gradient of the sum with respect to the
+        # copies is each scenario's gradient.
+        def total(thetas):
+            losses = scenario_losses(problem, robot, base, thetas, scenarios, per_scenario=True)
+            return jnp.sum(losses), losses
+
+        copies = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), theta)
+        (_, losses), grads = jax.value_and_grad(total, has_aux=True)(copies)
+        return losses, grads
+    unfenced = dataclasses.replace(problem, fence_cotangents=False)
+    return forward_value_and_grad(lambda th: scenario_losses(unfenced, robot, base, th, scenarios), theta)
+
+
+def clipped_mean(losses: np.ndarray, grads: dict, quantile: float) -> tuple[np.ndarray, dict, float]:
+    """``(mean loss, mean gradient, clip)``: the mean of the scenarios' gradients, each scaled
+    down to norm at most ``clip``, the ``quantile`` of their norms (all of ``theta`` together).
+
+    A few scenarios of a batch carry most of its gradient (README, gain tuning: one of 256 held
+    70 % of the squared norms at the defaults), so a minibatch's gradient points where its
+    heaviest scenario does; bounding each scenario's weight trades that variance for a bias.
+    Computed on the host in float64 from the whole minibatch, so it does not depend on how the
+    batch was cut over devices."""
+    leaves = {k: np.asarray(v, np.float64) for k, v in grads.items()}
+    n = np.asarray(losses).shape[0]
+    norms = np.sqrt(sum(np.sum(v.reshape(n, -1) ** 2, axis=1) for v in leaves.values()))
+    clip = float(np.quantile(norms, quantile))
+    scale = np.where(norms > clip, clip / np.maximum(norms, np.finfo(np.float64).tiny), 1.0)
+    mean = {k: np.mean(v * scale.reshape((n,) + (1,) * (v.ndim - 1)), axis=0) for k, v in leaves.items()}
+    return np.mean(np.asarray(losses, np.float64)), mean, clip
+
+
 def forward_value_and_grad(fn: Callable, theta: Any) -> tuple[jax.Array, Any]:
-    """``(fn(theta), d fn / d theta)`` of a scalar ``fn`` in forward mode: one Jacobian-vector
-    product per number of ``theta`` (a pytree), the products batched with ``vmap``."""
+    """``(fn(theta), d fn / d theta)`` in forward mode: one Jacobian-vector product per number
+    of ``theta`` (a pytree), the products batched with ``vmap``. ``fn`` returns a scalar, or an
+    array: then every leaf of the derivative has the output's axes in front."""
     flat, unravel = jax.flatten_util.ravel_pytree(theta)
     basis = jnp.eye(flat.size, dtype=flat.dtype)
     values, slopes = jax.vmap(lambda v: jax.jvp(lambda x: fn(unravel(x)), (flat,), (v,)))(basis)
+    slopes = jnp.moveaxis(slopes, 0, -1)  # the tuned numbers last
+    for _ in range(slopes.ndim - 1):
+        unravel = jax.vmap(unravel)
     return values[0], unravel(slopes)
 
 
@@ -453,26 +509,48 @@ def _kept(name: str, fn: Callable, problem: Problem, args: tuple, out_tree) -> C
     return program_cache.load_or_export(name, (problem,), bound, args, out_tree)
 
 
-def _gradient_program(problem: Problem, args: tuple) -> Callable:
-    """:func:`loss_and_grad` of ``problem`` on ``args = (robot, base, theta, scenarios)``, kept."""
+def _gradient_program(problem: Problem, args: tuple, per_scenario: bool = False) -> Callable:
+    """:func:`loss_and_grad` (or with ``per_scenario`` :func:`loss_and_scenario_grads`) of
+    ``problem`` on ``args = (robot, base, theta, scenarios)``, kept."""
+    if per_scenario:
+        return _kept("scenario_gradient", loss_and_scenario_grads, problem, args, jax.tree.structure((0, args[2])))
     return _kept("gradient", loss_and_grad, problem, args, jax.tree.structure((0, args[2])))
 
 
-def split_loss_and_grad(problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, parts: int):
+def split_loss_and_grad(
+    problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, parts: int, clip: float = 0.0
+):
     """:func:`loss_and_grad` of the batch cut into ``parts`` equal slices spread over the local
     devices (concurrently), then averaged. The cut does not depend on the device count, so
     neither do the results; with one device the slices run one after the other. The program is
-    kept in the program cache (a warm run does not trace it)."""
+    kept in the program cache (a warm run does not trace it).
+
+    ``clip`` in (0, 1]: the mean of the scenarios' gradients each clipped at that quantile of
+    their norms (:func:`clipped_mean`, ``TuneConfig.clip_scenarios``) instead of the gradient of
+    the mean; 0: the gradient of the mean."""
+    per_scenario = clip > 0
     devices = problem.chunking()[1] or jax.local_devices()
     if parts == 1:
-        return _gradient_program(problem, (robot, base, theta, scenarios))(robot, base, theta, scenarios)
-    slots = [devices[i % len(devices)] for i in range(parts)]
-    pieces = [jax.device_put((robot, base, theta, s), d) for s, d in zip(_split(scenarios, parts), slots)]
-    used = slots[: len(devices)]
-    # Compiled (or loaded from the caches) for every device at once, each on a thread of its own.
-    compiled = [f.result() for f in compile_on_devices(_gradient_program(problem, pieces[0]), pieces[0], used)]
-    results = [compiled[i % len(devices)](*args) for i, args in enumerate(pieces)]
+        results = [
+            _gradient_program(problem, (robot, base, theta, scenarios), per_scenario)(robot, base, theta, scenarios)
+        ]
+    else:
+        slots = [devices[i % len(devices)] for i in range(parts)]
+        pieces = [jax.device_put((robot, base, theta, s), d) for s, d in zip(_split(scenarios, parts), slots)]
+        used = slots[: len(devices)]
+        # Compiled (or loaded from the caches) for every device at once, each on a thread of its own.
+        program = _gradient_program(problem, pieces[0], per_scenario)
+        compiled = [f.result() for f in compile_on_devices(program, pieces[0], used)]
+        results = [compiled[i % len(devices)](*args) for i, args in enumerate(pieces)]
+    if not per_scenario and parts == 1:
+        return results[0]
     results = jax.device_get(results)
+    if per_scenario:
+        losses = np.concatenate([r[0] for r in results])
+        grads = {k: np.concatenate([r[1][k] for r in results]) for k in theta}
+        loss, grad, _ = clipped_mean(losses, grads, clip)
+        dtype = np.asarray(results[0][0]).dtype
+        return jnp.asarray(loss, dtype), {k: jnp.asarray(v, dtype) for k, v in grad.items()}
     loss = sum(r[0] for r in results) / parts
     grad = jax.tree.map(lambda *g: sum(g) / parts, *(r[1] for r in results))
     return jnp.asarray(loss), jax.tree.map(jnp.asarray, grad)
@@ -553,6 +631,9 @@ class TuneConfig:
       splits: each minibatch gradient (and each population) is computed in this many equal
         slices spread over the local devices; a fixed count keeps results independent of the
         number of devices.
+      clip_scenarios: (grad) 0: the gradient of the minibatch's mean loss; q in (0, 1]: the mean
+        of its scenarios' gradients, each clipped at the q-quantile of their norms
+        (:func:`clipped_mean`; measured in the README's tuning study).
     """
 
     method: str = "grad"
@@ -571,6 +652,7 @@ class TuneConfig:
     patience: int = 0
     splits: int = 2
     backtrack: bool = False
+    clip_scenarios: float = 0.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -589,6 +671,17 @@ class TuneConfig:
             raise ValueError(f"TuneConfig.patience = {self.patience!r}: expected an integer >= 0")
         if not isinstance(self.backtrack, bool):
             raise ValueError(f"TuneConfig.backtrack = {self.backtrack!r}: expected True or False")
+        if isinstance(self.clip_scenarios, bool) or not (
+            isinstance(self.clip_scenarios, int | float) and 0 <= self.clip_scenarios <= 1
+        ):
+            raise ValueError(
+                f"TuneConfig.clip_scenarios = {self.clip_scenarios!r}: expected 0 (off) or a quantile in (0, 1]"
+            )
+        if self.clip_scenarios and self.method != "grad":
+            raise ValueError(
+                f"TuneConfig.clip_scenarios = {self.clip_scenarios!r} with method {self.method!r}: it clips the "
+                "scenarios' gradients of method 'grad'"
+            )
         for name in ("learning_rate", "clip_norm", "sigma0"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -833,6 +926,7 @@ def compare_methods(
     log: Callable[[str], None] = print,
     parameters: tuple[str, ...] = DEFAULT_PARAMETERS,
     problem: Problem | None = None,
+    clip_scenarios: float = 0.0,
 ) -> dict:
     """Gradient tuning against CMA-ES and random search on the same sets, held-out evaluation.
 
@@ -841,6 +935,8 @@ def compare_methods(
     own default for the number of tuned scalars, ``4 + 3 ln n``). Each method's files go to
     ``out/<method>/``; writes ``out/results.json`` (the held-out table, and how many rollouts the
     gradient run needed to reach CMA-ES's best validation loss) and ``out/tuning_curves.png``.
+    ``clip_scenarios`` > 0 adds ``grad_clip``: the gradient run with its scenarios' gradients
+    clipped at that quantile (``TuneConfig.clip_scenarios``), on the same budget.
     Returns the results, with each method's history under ``histories``.
     """
     from jaxmobman.plots import tuning_curves_figure
@@ -857,6 +953,19 @@ def compare_methods(
     every = max(1, validate_every // 2)
     configs = {
         "grad": TuneConfig(method="grad", iterations=iterations, validate_every=validate_every, **common),
+        **(
+            {
+                "grad_clip": TuneConfig(
+                    method="grad",
+                    iterations=iterations,
+                    validate_every=validate_every,
+                    clip_scenarios=clip_scenarios,
+                    **common,
+                )
+            }
+            if clip_scenarios
+            else {}
+        ),
         "cmaes": TuneConfig(method="cmaes", iterations=generations, validate_every=every, **common),
         "random": TuneConfig(method="random", iterations=generations, validate_every=every, **common),
         # The smoothed gradient (forward rollouts only) gets the gradient-free methods' budget.
@@ -963,7 +1072,7 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
 
     for it in range(loop["it"] + 1, config.iterations + 1):
         batch = _minibatch(train, rng, config.batch_size)
-        loss, grad = split_loss_and_grad(problem, robot, base, theta, batch, config.splits)
+        loss, grad = split_loss_and_grad(problem, robot, base, theta, batch, config.splits, config.clip_scenarios)
         state["rollouts"] += config.batch_size
         finite = bool(jnp.isfinite(loss)) and all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grad))
         if finite:

@@ -51,7 +51,9 @@ from jaxmobman.tuning import (
     held_out_set,
 )
 
-METHODS = ("grad", "smoothed", "cmaes", "random")
+METHODS = ("grad", "grad_clip", "smoothed", "cmaes", "random")
+#: The study's gradient runs: the plain one, and (``clip_scenarios`` > 0) the clipped one.
+GRADIENT_RUNS = ("grad", "grad_clip")
 
 
 def _write(path: Path, data) -> None:
@@ -103,7 +105,8 @@ def _curves(folder: Path, histories: dict, problem: Problem, robot: Robot, test)
     saved = json.loads(path.read_text()) if path.exists() else {}
     curves = {}
     for method, history in histories.items():
-        stamp = [r["rollouts"] for r in history["records"]]
+        # What identifies the run's gains: a rerun on the same budget has the same rollouts.
+        stamp = [[r["rollouts"], r["val_loss"]] for r in history["records"]]
         old = saved.get(method)
         if isinstance(old, dict) and old.get("stamp") == stamp:
             curves[method] = old["curve"]
@@ -136,12 +139,15 @@ def run_study(
     validate_every: int = 10,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    clip_scenarios: float = 0.0,
 ) -> dict:
     """Run (or resume) the study and write ``out/study.json`` and ``out/study_curves.png``.
 
     ``parameter_sets`` maps a label to tuned fields (default: ``{"W,K,alpha_max":
     DEFAULT_PARAMETERS, "all": every continuous gain the controller reads}``). CMA-ES and random
-    search use CMA-ES's default population for the number of tuned scalars. Returns the study.
+    search use CMA-ES's default population for the number of tuned scalars. ``clip_scenarios``
+    > 0 adds the clipped gradient run ``grad_clip`` (:func:`~jaxmobman.tuning.compare_methods`).
+    Returns the study.
     """
     from jaxmobman.plots import study_curves_figure
 
@@ -173,6 +179,7 @@ def run_study(
                     log=log,
                     parameters=parameters,
                     problem=problem,
+                    clip_scenarios=clip_scenarios,
                 )
                 test = held_out_set(seed, n_train, n_val, n_test, GeneratorConfig(horizon=horizon), robot)
                 curves = _curves(folder, result["histories"], problem, robot, test)
@@ -186,6 +193,7 @@ def run_study(
         n_train=n_train,
         n_val=n_val,
         horizon=horizon,
+        clip_scenarios=clip_scenarios,
     )
     _write(out / "study.json", study)
     study_curves_figure(runs, out / "study_curves.png")
@@ -217,27 +225,31 @@ def summarize_study(runs: list[dict], parameter_sets: dict, n_test: int) -> dict
                 "success_rate": wins / total,
                 "success_ci95": list(wilson_interval(wins, total)),
             }
-        per_seed = []
-        for m in members:
-            target = m["result"]["table"]["cmaes"]["loss"]
-            cmaes_rollouts = m["result"]["table"]["cmaes"]["rollouts"]
-            reached = _reached(m["curves"]["grad"], target)
-            per_seed.append(
-                {
-                    "seed": m["seed"],
-                    "cmaes_test_loss": target,
-                    "grad_test_loss": m["result"]["table"]["grad"]["loss"],
-                    "grad_rollouts_to_reach_cmaes": reached,
-                    "fraction_of_cmaes_rollouts": None if reached is None else reached / cmaes_rollouts,
-                }
-            )
-        row["grad_vs_cmaes"] = per_seed
-        # Paired by seed (same training, validation and held-out sets): the seeds' sets differ,
-        # so this interval is the one that compares the methods.
-        mean, lo, hi = t_interval([s["grad_test_loss"] - s["cmaes_test_loss"] for s in per_seed])
-        row["grad_minus_cmaes_test_loss"] = {"mean": mean, "ci95": [lo, hi]}
+        for run in (r for r in GRADIENT_RUNS if all(r in m["result"]["table"] for m in members)):
+            per_seed = [_against_cmaes(m, run) for m in members]
+            # Paired by seed (same training, validation and held-out sets): the seeds' sets differ,
+            # so this interval is the one that compares the methods.
+            mean, lo, hi = t_interval([s["grad_test_loss"] - s["cmaes_test_loss"] for s in per_seed])
+            suffix = "" if run == "grad" else run[len("grad") :]
+            row[f"grad{suffix}_vs_cmaes"] = per_seed
+            row[f"grad{suffix}_minus_cmaes_test_loss"] = {"mean": mean, "ci95": [lo, hi]}
         rows.append(row)
     return {"rows": rows, "n_test": n_test}
+
+
+def _against_cmaes(member: dict, run: str) -> dict:
+    """One seed's gradient run ``run`` against its CMA-ES run: both final held-out losses, and
+    the rollouts the gradient's held-out learning curve took to reach CMA-ES's."""
+    table = member["result"]["table"]
+    target, cmaes_rollouts = table["cmaes"]["loss"], table["cmaes"]["rollouts"]
+    reached = _reached(member["curves"][run], target)
+    return {
+        "seed": member["seed"],
+        "cmaes_test_loss": target,
+        "grad_test_loss": table[run]["loss"],
+        "grad_rollouts_to_reach_cmaes": reached,
+        "fraction_of_cmaes_rollouts": None if reached is None else reached / cmaes_rollouts,
+    }
 
 
 def format_study(study: dict) -> str:
@@ -254,21 +266,25 @@ def format_study(study: dict) -> str:
                 f"{cell['test_loss_mean']:>12.4f} [{lo:.4f}, {hi:.4f}]"
                 f"{cell['success_rate']:>10.4f} [{slo:.4f}, {shi:.4f}]"
             )
-        parts = []
-        for s in row["grad_vs_cmaes"]:
-            f = s["fraction_of_cmaes_rollouts"]
-            if f is None:
-                parts.append(f"seed {s['seed']}: not reached")
-            elif s["grad_rollouts_to_reach_cmaes"] == 0:
-                parts.append(f"seed {s['seed']}: 0 (CMA-ES no better than the defaults)")
-            else:
-                parts.append(f"seed {s['seed']}: {f:.3f}")
-        d = row["grad_minus_cmaes_test_loss"]
-        lines.append(
-            f"{'':<16}grad - CMA-ES held-out loss, paired by seed: {d['mean']:+.4f} "
-            f"[{d['ci95'][0]:+.4f}, {d['ci95'][1]:+.4f}]; fraction of CMA-ES's rollouts the gradient needed "
-            "to reach its final held-out loss: " + "; ".join(parts)
-        )
+        for run in GRADIENT_RUNS:
+            suffix = "" if run == "grad" else run[len("grad") :]
+            if f"grad{suffix}_vs_cmaes" not in row:
+                continue
+            parts = []
+            for s in row[f"grad{suffix}_vs_cmaes"]:
+                f = s["fraction_of_cmaes_rollouts"]
+                if f is None:
+                    parts.append(f"seed {s['seed']}: not reached")
+                elif s["grad_rollouts_to_reach_cmaes"] == 0:
+                    parts.append(f"seed {s['seed']}: 0 (CMA-ES no better than the defaults)")
+                else:
+                    parts.append(f"seed {s['seed']}: {f:.3f}")
+            d = row[f"grad{suffix}_minus_cmaes_test_loss"]
+            lines.append(
+                f"{'':<16}{run} - CMA-ES held-out loss, paired by seed: {d['mean']:+.4f} "
+                f"[{d['ci95'][0]:+.4f}, {d['ci95'][1]:+.4f}]; fraction of CMA-ES's rollouts {run} needed "
+                "to reach its final held-out loss: " + "; ".join(parts)
+            )
     return "\n".join(lines)
 
 
@@ -552,4 +568,130 @@ def format_pareto(result: dict) -> str:
                 f"{name:<12}{r['label']:<15}{r['speed_ratio']:>12.4f}{r['unsafe_rate']:>10.4f} [{lo:.4f}, {hi:.4f}]"
                 f"{r['min_clearance_p05']:>15.3f}{r['success_rate']:>9.4f}"
             )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# How the scenarios' gradients spread (experiments/scenario_gradients.py)
+# --------------------------------------------------------------------------------------------------
+
+
+def scenario_gradients(
+    problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios, chunk: int = 64
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(losses (N,), gradients (N, P))``: each scenario's loss and its gradient with respect to
+    ``theta`` flattened, its fields in sorted order, as JAX orders a dict's leaves
+    (:func:`~jaxmobman.tuning.loss_and_scenario_grads`, ``chunk`` at a time)."""
+    from jaxmobman.tuning import loss_and_scenario_grads
+
+    parameters = sorted(theta)
+    losses, grads = [], []
+    for start in range(0, scenarios.batch_size, chunk):
+        part = scenarios[start : start + chunk]
+        loss, grad = jax.device_get(loss_and_scenario_grads(problem, robot, base, theta, part))
+        losses.append(np.asarray(loss, np.float64))
+        grads.append(np.concatenate([np.asarray(grad[k], np.float64).reshape(len(loss), -1) for k in parameters], 1))
+    return np.concatenate(losses), np.concatenate(grads)
+
+
+def _cosine(a: np.ndarray, b: np.ndarray) -> float:
+    den = np.linalg.norm(a) * np.linalg.norm(b)
+    return float(a @ b / den) if den > 0 else float("nan")
+
+
+def gradient_spread(
+    grads: np.ndarray, batch_size: int, quantiles: tuple[float, ...] = (0.5, 0.9), draws: int = 200, seed: int = 0
+) -> dict:
+    """How a set's scenario gradients (N, P) spread, and what a minibatch of ``batch_size`` sees.
+
+    - ``norm_quantiles``: of the scenarios' gradient norms (0, 10, 50, 90, 99, 100 %);
+    - ``top_share``: the share of the sum of squared norms held by the 1, 3 and 10 largest;
+    - per estimator (``mean``: the gradient of the minibatch's mean loss; ``clip Q``: the mean of
+      its scenarios' gradients clipped at their Q-quantile, :func:`~jaxmobman.tuning.clipped_mean`):
+      ``minibatch_cosine``, quantiles (10, 50, 90 %) over ``draws`` random minibatches of the
+      cosine between the minibatch's estimate and the same estimator on the whole set; and
+      ``cosine_with_mean``, between the estimator on the whole set and the gradient of the set's
+      mean loss (1 for ``mean``: how far clipping turns the direction).
+    """
+    from jaxmobman.tuning import clipped_mean
+
+    n = grads.shape[0]
+    if not 1 <= batch_size <= n:
+        raise ValueError(f"batch_size = {batch_size}: expected 1 .. {n}, the scenarios given")
+    norms = np.linalg.norm(grads, axis=1)
+    order = np.argsort(-norms)
+    total = float(np.sum(norms**2))
+    rng = np.random.default_rng(seed)
+    picks = [np.sort(rng.choice(n, size=batch_size, replace=False)) for _ in range(draws)]
+    full_mean = grads.mean(0)
+    zeros = np.zeros(n)
+
+    def estimate(g: np.ndarray, q: float | None) -> np.ndarray:
+        return g.mean(0) if q is None else clipped_mean(zeros[: len(g)], {"g": g}, q)[1]["g"]
+
+    estimators = {}
+    for name, q in (("mean", None), *((f"clip {q:g}", q) for q in quantiles)):
+        whole = estimate(grads, q)
+        cosines = [_cosine(estimate(grads[i], q), whole) for i in picks]
+        estimators[name] = {
+            "minibatch_cosine": np.quantile(cosines, [0.1, 0.5, 0.9]).tolist(),
+            "cosine_with_mean": _cosine(whole, full_mean),
+        }
+    return {
+        "n": n,
+        "batch_size": batch_size,
+        "norm_quantiles": dict(
+            zip(("0", "10", "50", "90", "99", "100"), np.quantile(norms, [0, 0.1, 0.5, 0.9, 0.99, 1]).tolist())
+        ),
+        "top_share": {str(k): float(np.sum(norms[order[:k]] ** 2) / total) if total > 0 else 0.0 for k in (1, 3, 10)},
+        "estimators": estimators,
+    }
+
+
+def precision_gap(losses32, grads32, losses64, grads64, flip: float = 1e-5) -> dict:
+    """How the float32 scenario gradients differ from the float64 ones of the same scenarios:
+    ``flipped``, the scenarios whose losses differ by more than ``flip`` (a switch of the
+    arbitration moved: another trajectory); quantiles (50, 90, 99, 100 %) of the scenarios'
+    relative gradient errors, on the others and on the flipped ones; and the relative error of
+    the set's mean gradient."""
+    norms = np.linalg.norm(grads64, axis=1)
+    err = np.linalg.norm(grads32 - grads64, axis=1) / np.maximum(norms, np.finfo(np.float64).tiny)
+    flipped = np.abs(np.asarray(losses32) - np.asarray(losses64)) > flip
+
+    def q(x):
+        return np.quantile(x, [0.5, 0.9, 0.99, 1]).tolist() if x.size else None
+
+    mean64 = grads64.mean(0)
+    return {
+        "flipped": int(flipped.sum()),
+        "relative_error_same_trajectory": q(err[~flipped]),
+        "relative_error_flipped": q(err[flipped]),
+        "mean_gradient_relative_error": float(np.linalg.norm(grads32.mean(0) - mean64) / np.linalg.norm(mean64)),
+    }
+
+
+def format_spread(report: dict) -> str:
+    """:func:`gradient_spread` (and :func:`precision_gap`, where there is one) as text."""
+    s = report["spread"]
+    q = s["norm_quantiles"]
+    lines = [
+        f"{s['n']} scenarios; gradient norms: median {q['50']:.3g}, 90 % {q['90']:.3g}, 99 % {q['99']:.3g}, "
+        f"max {q['100']:.3g}",
+        "share of the squared norms in the largest 1 / 3 / 10: "
+        + " / ".join(f"{s['top_share'][k]:.2f}" for k in ("1", "3", "10")),
+        f"cosine of a minibatch of {s['batch_size']}'s estimate with the whole set's [10 %, median, 90 %], "
+        "and of the whole set's with the gradient of its mean:",
+    ]
+    for name, e in s["estimators"].items():
+        lo, mid, hi = e["minibatch_cosine"]
+        lines.append(f"  {name:<10} {mid:.3f} [{lo:.3f}, {hi:.3f}]   {e['cosine_with_mean']:.3f}")
+    gap = report.get("precision")
+    if gap:
+        same, other = gap["relative_error_same_trajectory"], gap["relative_error_flipped"]
+        text = f"float32 against float64: {gap['flipped']} of {s['n']} scenarios on another trajectory"
+        if same:
+            text += f"; relative gradient error on the same one: median {same[0]:.2g}, 99 % {same[2]:.2g}"
+        if other:
+            text += f", on another: median {other[0]:.2g}, max {other[3]:.2g}"
+        lines.append(text + f"; the set's mean gradient: {gap['mean_gradient_relative_error']:.2g}")
     return "\n".join(lines)

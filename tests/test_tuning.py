@@ -214,6 +214,9 @@ def test_cli_tune_writes_gains_history_and_held_out_summaries(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["tune", "--out", str(tmp_path / "x"), "--parameters", "W,M_x"])
     assert "parameters" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["tune", "--out", str(tmp_path / "x"), "--clip-scenarios", "1.5"])
+    assert "--clip-scenarios = 1.5" in capsys.readouterr().err
 
 
 def test_non_finite_gradient_skips_the_step_and_never_writes_nan(tmp_path, monkeypatch):
@@ -255,6 +258,11 @@ def test_tune_config_errors_name_the_field():
     with pytest.raises(ValueError, match="batch_size"):
         tu.TuneConfig(batch_size=64, n_train=32)
     assert dataclasses.replace(tu.TuneConfig(), parameters=("W",)).parameters == ("W",)
+    for bad in (-0.1, 1.5, float("nan"), True):
+        with pytest.raises(ValueError, match="clip_scenarios"):
+            tu.TuneConfig(clip_scenarios=bad)
+    with pytest.raises(ValueError, match=r"clip_scenarios.*cmaes"):
+        tu.TuneConfig(method="cmaes", clip_scenarios=0.5)
 
 
 def test_smoothed_gradient_estimates_the_gradient():
@@ -270,6 +278,43 @@ def test_smoothed_gradient_estimates_the_gradient():
     # Across a step of the loss (a switch) it sees the jump, where a derivative sees nothing.
     g = tu.smoothed_gradient(np.heaviside(0.1 * eps[:, 0], 0), np.heaviside(-0.1 * eps[:, 0], 0), eps, 0.1)
     assert g[0] == pytest.approx(1 / (0.1 * np.sqrt(2 * np.pi)), rel=0.05)  # the step's smoothed slope
+
+
+@pytest.mark.slow  # compiles a forward-mode rollout with 33 tangents
+def test_scenario_gradients_in_forward_mode_are_those_of_reverse_mode(key):
+    robot, base = jm.Robot(), jm.Gains()
+    batch = _batch(key, 2, 100)
+    theta = tu.gains_to_theta(base, tu.all_parameters())
+    losses, grads = tu.loss_and_scenario_grads(EXACT, robot, base, theta, batch)
+    f_losses, f_grads = tu.forward_value_and_grad(lambda th: tu.scenario_losses(EXACT, robot, base, th, batch), theta)
+    np.testing.assert_allclose(f_losses, losses, rtol=1e-5, atol=1e-6)
+    for name in theta:
+        np.testing.assert_allclose(f_grads[name], grads[name], rtol=1e-3, atol=1e-6)
+
+
+def test_clipped_mean_bounds_every_scenario_against_the_raw_gradients():
+    rng = np.random.default_rng(0)
+    grads = {"a": rng.normal(size=(9, 2)) * np.arange(1, 10)[:, None] ** 2, "b": rng.normal(size=(9,))}
+    losses = rng.normal(size=9)
+    norms = np.sqrt(np.sum(grads["a"] ** 2, axis=1) + grads["b"] ** 2)
+    loss, mean, clip = tu.clipped_mean(losses, grads, 0.5)
+    assert loss == pytest.approx(losses.mean()) and clip == pytest.approx(np.median(norms))
+    # Scenario by scenario: below the clip unchanged, above it scaled to the clip, same direction.
+    scaled = {k: [] for k in grads}
+    for i in range(9):
+        s = min(1.0, clip / norms[i])
+        for k in grads:
+            scaled[k].append(grads[k][i] * s)
+        assert s * norms[i] <= clip * (1 + 1e-12)
+    for k in grads:
+        np.testing.assert_allclose(mean[k], np.mean(scaled[k], axis=0), rtol=1e-12)
+    # The top quantile clips nothing: the plain mean.
+    _, plain, _ = tu.clipped_mean(losses, grads, 1.0)
+    for k in grads:
+        np.testing.assert_allclose(plain[k], grads[k].mean(0), rtol=1e-12)
+    # A zero gradient stays zero (no division by its norm).
+    zero = {"a": np.zeros((3, 2)), "b": np.zeros(3)}
+    assert all(np.all(v == 0) for v in tu.clipped_mean(np.zeros(3), zero, 0.5)[1].values())
 
 
 def _small_config(**changes) -> tu.TuneConfig:
@@ -295,13 +340,20 @@ def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "method, backtrack",
-    [("grad", False), ("grad", True), ("smoothed", False), pytest.param("cmaes", False, marks=pytest.mark.slow)],
+    "method, backtrack, clip",
+    [
+        ("grad", False, 0.0),
+        ("grad", True, 0.0),
+        ("grad", False, 0.5),
+        ("smoothed", False, 0.0),
+        pytest.param("cmaes", False, 0.0, marks=pytest.mark.slow),
+    ],
 )
-def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method, backtrack):
+def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method, backtrack, clip):
     # The sizes and parameters of the CLI test above, so the programs are compiled once for both.
     # Long steps with backtracking, so that the run backtracks.
-    config = _small_config(method=method, backtrack=backtrack, learning_rate=3.0 if backtrack else 0.05)
+    lr = 3.0 if backtrack else 0.05
+    config = _small_config(method=method, backtrack=backtrack, learning_rate=lr, clip_scenarios=clip)
     whole = tu.tune(config, tmp_path / "whole", progress=False)
     calls = {"n": 0}
     real = tu.split_loss_and_grad if method == "grad" else tu.split_population_loss
@@ -330,3 +382,34 @@ def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkey
     (tmp_path / "parts" / "checkpoint.pkl").write_bytes(pickle.dumps(saved))
     again = tu.tune(config, tmp_path / "parts", progress=False, resume=True)
     assert again["records"] == resumed["records"]
+
+
+def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_the_whole_minibatch(key):
+    # After the resume tests, whose clipped run kept the programs this one calls (same shapes).
+    robot, base = jm.Robot(), jm.Gains()
+    batch = _batch(key, 4, 100)
+    theta = tu.gains_to_theta(base, tu.all_parameters())
+    halves = [jax.device_get(tu.loss_and_scenario_grads(EXACT, robot, base, theta, h)) for h in (batch[:2], batch[2:])]
+    loss, grad = tu.loss_and_grad(EXACT, robot, base, theta, batch[:2])
+    np.testing.assert_allclose(float(np.mean(halves[0][0])), float(loss), rtol=1e-6)
+    for name in theta:
+        assert halves[0][1][name].shape == (2, *jnp.shape(theta[name]))
+        np.testing.assert_allclose(halves[0][1][name].mean(0), grad[name], rtol=1e-4, atol=1e-7)
+
+    loss, grad = tu.split_loss_and_grad(EXACT, robot, base, theta, batch, 2, clip=0.5)
+    losses = np.concatenate([h[0] for h in halves])
+    grads = {k: np.concatenate([h[1][k] for h in halves]) for k in theta}
+    expected_loss, expected, _ = tu.clipped_mean(losses, grads, 0.5)
+    assert float(loss) == pytest.approx(expected_loss, rel=1e-6)
+    for name in theta:
+        np.testing.assert_allclose(grad[name], expected[name], rtol=1e-6, atol=1e-9)
+
+    def flat(g):
+        return np.concatenate([np.ravel(g[k]) for k in theta])
+
+    # Clipping happened, and over the four scenarios: not the plain mean, not the slices' clips.
+    plain = {k: v.mean(0) for k, v in grads.items()}
+    per_slice = [tu.clipped_mean(h[0], h[1], 0.5)[1] for h in halves]
+    sliced = {k: (per_slice[0][k] + per_slice[1][k]) / 2 for k in theta}
+    for other in (plain, sliced):
+        assert np.linalg.norm(flat(grad) - flat(other)) > 1e-3 * np.linalg.norm(flat(other))

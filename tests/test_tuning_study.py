@@ -1,5 +1,6 @@
 """The tuning study's aggregate: intervals over seeds, pooled success, the gradient's reach."""
 
+import json
 import math
 import subprocess
 import sys
@@ -15,7 +16,10 @@ from jaxmobman.tuning_study import (
     _reached,
     format_controllers,
     format_pareto,
+    format_spread,
     format_study,
+    gradient_spread,
+    precision_gap,
     summarize_study,
     t_interval,
 )
@@ -57,7 +61,8 @@ def test_summary_pools_success_and_pairs_the_loss_difference_by_seed():
     assert grad["test_loss"] == [0.6, 1.5] and grad["test_loss_mean"] == pytest.approx(1.05)
     assert grad["success_rate"] == pytest.approx(0.90)  # (95 + 85) / 200
     assert grad["success_ci95"] == pytest.approx(list(wilson_interval(180, 200)))
-    reach = {s["seed"]: s for s in row["grad_vs_cmaes"]}
+    reach_list = row["grad_vs_cmaes"]
+    reach = {s["seed"]: s for s in reach_list}
     assert reach[0]["grad_rollouts_to_reach_cmaes"] == 160 and reach[0]["fraction_of_cmaes_rollouts"] == 0.1
     assert reach[1]["grad_rollouts_to_reach_cmaes"] is None  # 1.5 never reaches CMA-ES's 1.4
     diff = row["grad_minus_cmaes_test_loss"]
@@ -65,6 +70,55 @@ def test_summary_pools_success_and_pairs_the_loss_difference_by_seed():
     assert diff["ci95"][0] < 0 < diff["ci95"][1]
     text = format_study(study)
     assert "seed 0: 0.100" in text and "seed 1: not reached" in text
+    assert "grad_clip" not in text and "grad_clip_vs_cmaes" not in row
+    # The clipped gradient run, where there is one, is compared with CMA-ES the same way.
+    for run, loss, curve in zip(runs, (0.65, 1.3), ([(0, 1.0), (320, 0.69)], [(0, 2.0), (96, 1.3)])):
+        run["result"]["table"]["grad_clip"] = {"loss": loss, "success_rate": 0.9, "rollouts": 320}
+        run["curves"]["grad_clip"] = [{"rollouts": r, "test_loss": v} for r, v in curve]
+    row = summarize_study(runs, {"s": ("W",)}, n_test)["rows"][0]
+    assert row["grad_vs_cmaes"] == reach_list
+    clip = {s["seed"]: s for s in row["grad_clip_vs_cmaes"]}
+    assert clip[0]["fraction_of_cmaes_rollouts"] == 0.2 and clip[1]["grad_rollouts_to_reach_cmaes"] == 96
+    assert row["grad_clip_minus_cmaes_test_loss"]["mean"] == pytest.approx((-0.05 - 0.1) / 2)
+    text = format_study({"rows": [row], "n_test": n_test})
+    assert "grad_clip - CMA-ES held-out loss, paired by seed: -0.0750" in text and "seed 1: 0.060" in text
+
+
+def test_gradient_spread_against_the_raw_gradients():
+    rng = np.random.default_rng(1)
+    grads = np.array([1.0, 0.5, 0.0]) + 0.3 * rng.normal(size=(40, 3))
+    grads[7] = [0.0, 0.0, 100.0]  # one scenario carries most of the gradient, elsewhere
+    spread = gradient_spread(grads, 8, (0.5,), draws=50)
+    norms = np.linalg.norm(grads, axis=1)
+    assert spread["top_share"]["1"] == pytest.approx(norms[7] ** 2 / np.sum(norms**2))
+    assert spread["norm_quantiles"]["100"] == pytest.approx(norms[7])
+    assert spread["norm_quantiles"]["50"] == pytest.approx(np.median(norms))
+    mean, clip = spread["estimators"]["mean"], spread["estimators"]["clip 0.5"]
+    assert mean["cosine_with_mean"] == pytest.approx(1.0)
+    # The heavy scenario sets the mean's direction: a minibatch without it points elsewhere,
+    # the clipped estimate does not depend on it.
+    assert mean["minibatch_cosine"][0] < 0.5 < clip["minibatch_cosine"][1]
+    assert clip["cosine_with_mean"] < 0.99
+    whole = gradient_spread(grads, 40, (0.5,), draws=3)  # the minibatch is the whole set
+    for e in whole["estimators"].values():
+        assert e["minibatch_cosine"] == pytest.approx([1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="batch_size = 41"):
+        gradient_spread(grads, 41)
+
+
+def test_precision_gap_separates_scenarios_on_another_trajectory():
+    g64 = np.ones((4, 2))
+    g32 = g64 * np.array([1.0, 1.001, 1.0, 3.0])[:, None]
+    losses64 = np.zeros(4)
+    losses32 = np.array([0.0, 1e-7, 0.0, 0.5])  # scenario 3 switched elsewhere
+    gap = precision_gap(losses32, g32, losses64, g64)
+    assert gap["flipped"] == 1
+    assert gap["relative_error_same_trajectory"][3] == pytest.approx(0.001)
+    assert gap["relative_error_flipped"] == pytest.approx([2.0] * 4)
+    assert gap["mean_gradient_relative_error"] == pytest.approx(0.50025)  # (1 + 1.001 + 1 + 3) / 4 - 1
+    spread = gradient_spread(g32, 2, (0.5,), draws=2)
+    text = format_spread({"spread": spread, "precision": gap})
+    assert "1 of 4 scenarios on another trajectory" in text and "max 2" in text
 
 
 def test_experiment_refuses_bad_flags():
@@ -73,6 +127,13 @@ def test_experiment_refuses_bad_flags():
     assert bad.returncode == 2 and "--seeds" in bad.stderr and "integers" in bad.stderr
     bad = subprocess.run([*script, "--sets", "W,gain_of_nothing"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "fields of Gains" in bad.stderr
+    gradients = [sys.executable, str(ROOT / "experiments" / "scenario_gradients.py")]
+    bad = subprocess.run([*gradients, "--quantiles", "0.5,2"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--quantiles = '0.5,2': expected comma-separated numbers in (0, 1]" in bad.stderr
+    bad = subprocess.run([*gradients, "--n", "8", "--batch-size", "16"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--batch-size = 16: expected <= --n = 8" in bad.stderr
+    bad = subprocess.run([*script, "--clip-scenarios", "2"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--clip-scenarios = 2.0: expected 0 (off) or a quantile in (0, 1]" in bad.stderr
     script = [sys.executable, str(ROOT / "experiments" / "tune_controllers.py")]
     bad = subprocess.run([*script, "--mujoco-iterations", "-1"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "--mujoco-iterations = -1" in bad.stderr
@@ -86,15 +147,38 @@ def test_experiment_refuses_bad_flags():
 def test_study_runs_end_to_end_and_resumes(tmp_path):
     args = [sys.executable, str(ROOT / "experiments" / "tune_compare.py"), "--out", str(tmp_path), "--seeds", "0"]
     args += ["--iterations", "2", "--sets", "W,K,alpha_max", "--n-train", "8", "--n-val", "8", "--n-test", "16"]
-    args += ["--horizon", "60", "--batch-size", "4", "--validate-every", "1", "--no-progress"]
+    args += [
+        "--horizon",
+        "60",
+        "--batch-size",
+        "4",
+        "--validate-every",
+        "1",
+        "--no-progress",
+        "--clip-scenarios",
+        "0.5",
+    ]
     first = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
     assert first.returncode == 0, first.stderr[-2000:]
+    assert "grad_clip" in json.loads((tmp_path / "study.json").read_text())["rows"][0]["methods"]
     for name in ("study.json", "study_curves.png", "W_K_alpha_max/it2/seed0/held_out_curves.json"):
         assert (tmp_path / name).exists(), name
     before = (tmp_path / "study.json").read_text()
     again = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-2000:]
     assert (tmp_path / "study.json").read_text() == before  # the finished runs are read back, not redone
+
+
+@pytest.mark.slow  # compiles the scenario gradients in float32 and float64
+def test_scenario_gradients_experiment_runs(tmp_path):
+    args = [sys.executable, str(ROOT / "experiments" / "scenario_gradients.py"), "--out", str(tmp_path)]
+    args += ["--n", "4", "--horizon", "60", "--batch-size", "2", "--parameters", "W,K", "--float64"]
+    run = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["spread"]["n"] == 4 and set(report["spread"]["estimators"]) == {"mean", "clip 0.5", "clip 0.9"}
+    assert report["precision"]["mean_gradient_relative_error"] < 1e-2
+    assert (tmp_path / "scenario_gradients.png").exists() and "on another trajectory" in run.stdout
 
 
 def test_paired_counts_and_the_controllers_table():
