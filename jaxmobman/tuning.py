@@ -517,6 +517,34 @@ def _gradient_program(problem: Problem, args: tuple, per_scenario: bool = False)
     return _kept("gradient", loss_and_grad, problem, args, jax.tree.structure((0, args[2])))
 
 
+def _on_devices(
+    problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, parts: int, per_scenario
+):
+    """The kept gradient program (:func:`_gradient_program`) of each of ``parts`` equal slices of
+    the batch, the slices spread over the local devices (concurrently): the list of its outputs."""
+    if parts == 1:
+        args = (robot, base, theta, scenarios)
+        return [_gradient_program(problem, args, per_scenario)(*args)]
+    devices = problem.chunking()[1] or jax.local_devices()
+    slots = [devices[i % len(devices)] for i in range(parts)]
+    pieces = [jax.device_put((robot, base, theta, s), d) for s, d in zip(_split(scenarios, parts), slots)]
+    used = slots[: len(devices)]
+    # Compiled (or loaded from the caches) for every device at once, each on a thread of its own.
+    program = _gradient_program(problem, pieces[0], per_scenario)
+    compiled = [f.result() for f in compile_on_devices(program, pieces[0], used)]
+    return [compiled[i % len(devices)](*args) for i, args in enumerate(pieces)]
+
+
+def split_scenario_grads(
+    problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, parts: int
+) -> tuple[np.ndarray, dict]:
+    """:func:`loss_and_scenario_grads` of the batch cut as :func:`split_loss_and_grad` cuts it:
+    every scenario's loss and gradient (NumPy, the scenarios in order)."""
+    results = jax.device_get(_on_devices(problem, robot, base, theta, scenarios, parts, per_scenario=True))
+    losses = np.concatenate([r[0] for r in results])
+    return losses, {k: np.concatenate([r[1][k] for r in results]) for k in theta}
+
+
 def split_loss_and_grad(
     problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, parts: int, clip: float = 0.0
 ):
@@ -525,32 +553,17 @@ def split_loss_and_grad(
     neither do the results; with one device the slices run one after the other. The program is
     kept in the program cache (a warm run does not trace it).
 
-    ``clip`` in (0, 1]: the mean of the scenarios' gradients each clipped at that quantile of
-    their norms (:func:`clipped_mean`, ``TuneConfig.clip_scenarios``) instead of the gradient of
-    the mean; 0: the gradient of the mean."""
-    per_scenario = clip > 0
-    devices = problem.chunking()[1] or jax.local_devices()
+    ``clip`` in (0, 1]: the mean of the scenarios' gradients (:func:`split_scenario_grads`) each
+    clipped at that quantile of their norms (:func:`clipped_mean`, ``TuneConfig.clip_scenarios``)
+    instead of the gradient of the mean; 0: the gradient of the mean."""
+    if clip > 0:
+        losses, grads = split_scenario_grads(problem, robot, base, theta, scenarios, parts)
+        loss, grad, _ = clipped_mean(losses, grads, clip)
+        return jnp.asarray(loss, losses.dtype), {k: jnp.asarray(v, losses.dtype) for k, v in grad.items()}
+    results = _on_devices(problem, robot, base, theta, scenarios, parts, per_scenario=False)
     if parts == 1:
-        results = [
-            _gradient_program(problem, (robot, base, theta, scenarios), per_scenario)(robot, base, theta, scenarios)
-        ]
-    else:
-        slots = [devices[i % len(devices)] for i in range(parts)]
-        pieces = [jax.device_put((robot, base, theta, s), d) for s, d in zip(_split(scenarios, parts), slots)]
-        used = slots[: len(devices)]
-        # Compiled (or loaded from the caches) for every device at once, each on a thread of its own.
-        program = _gradient_program(problem, pieces[0], per_scenario)
-        compiled = [f.result() for f in compile_on_devices(program, pieces[0], used)]
-        results = [compiled[i % len(devices)](*args) for i, args in enumerate(pieces)]
-    if not per_scenario and parts == 1:
         return results[0]
     results = jax.device_get(results)
-    if per_scenario:
-        losses = np.concatenate([r[0] for r in results])
-        grads = {k: np.concatenate([r[1][k] for r in results]) for k in theta}
-        loss, grad, _ = clipped_mean(losses, grads, clip)
-        dtype = np.asarray(results[0][0]).dtype
-        return jnp.asarray(loss, dtype), {k: jnp.asarray(v, dtype) for k, v in grad.items()}
     loss = sum(r[0] for r in results) / parts
     grad = jax.tree.map(lambda *g: sum(g) / parts, *(r[1] for r in results))
     return jnp.asarray(loss), jax.tree.map(jnp.asarray, grad)

@@ -385,20 +385,19 @@ def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkey
 
 
 def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_the_whole_minibatch(key):
-    # After the resume tests, whose clipped run kept the programs this one calls (same shapes).
+    # After the resume tests, whose clipped run compiled the programs this one calls (the same
+    # shapes), and the NaN test, which compiled loss_and_grad on two scenarios.
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 4, 100)
     theta = tu.gains_to_theta(base, tu.all_parameters())
-    halves = [jax.device_get(tu.loss_and_scenario_grads(EXACT, robot, base, theta, h)) for h in (batch[:2], batch[2:])]
+    losses, grads = tu.split_scenario_grads(EXACT, robot, base, theta, batch, 2)
     loss, grad = tu.loss_and_grad(EXACT, robot, base, theta, batch[:2])
-    np.testing.assert_allclose(float(np.mean(halves[0][0])), float(loss), rtol=1e-6)
+    np.testing.assert_allclose(float(np.mean(losses[:2])), float(loss), rtol=1e-6)
     for name in theta:
-        assert halves[0][1][name].shape == (2, *jnp.shape(theta[name]))
-        np.testing.assert_allclose(halves[0][1][name].mean(0), grad[name], rtol=1e-4, atol=1e-7)
+        assert grads[name].shape == (4, *jnp.shape(theta[name]))
+        np.testing.assert_allclose(grads[name][:2].mean(0), grad[name], rtol=1e-4, atol=1e-7)
 
     loss, grad = tu.split_loss_and_grad(EXACT, robot, base, theta, batch, 2, clip=0.5)
-    losses = np.concatenate([h[0] for h in halves])
-    grads = {k: np.concatenate([h[1][k] for h in halves]) for k in theta}
     expected_loss, expected, _ = tu.clipped_mean(losses, grads, 0.5)
     assert float(loss) == pytest.approx(expected_loss, rel=1e-6)
     for name in theta:
@@ -409,6 +408,7 @@ def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_t
 
     # Clipping happened, and over the four scenarios: not the plain mean, not the slices' clips.
     plain = {k: v.mean(0) for k, v in grads.items()}
+    halves = [(losses[i : i + 2], {k: v[i : i + 2] for k, v in grads.items()}) for i in (0, 2)]
     per_slice = [tu.clipped_mean(h[0], h[1], 0.5)[1] for h in halves]
     sliced = {k: (per_slice[0][k] + per_slice[1][k]) / 2 for k in theta}
     for other in (plain, sliced):
