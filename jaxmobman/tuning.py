@@ -440,9 +440,10 @@ def loss_and_scenario_grads(problem: Problem, robot: Robot, base: Gains, theta: 
     return forward_value_and_grad(lambda th: scenario_losses(unfenced, robot, base, th, scenarios), theta)
 
 
-def clipped_mean(losses: np.ndarray, grads: dict, quantile: float) -> tuple[np.ndarray, dict, float]:
-    """``(mean loss, mean gradient, clip)``: the mean of the scenarios' gradients, each scaled
-    down to norm at most ``clip``, the ``quantile`` of their norms (all of ``theta`` together).
+def clipped_mean(grads: dict, quantile: float) -> tuple[dict, float]:
+    """``(mean gradient, clip)``: the mean of the scenarios' gradients (every leaf with a leading
+    scenario axis), each scaled down to norm at most ``clip``, the ``quantile`` of their norms
+    (all of ``theta`` together).
 
     A few scenarios of a batch carry most of its gradient (README, gain tuning: one of 256 held
     70 % of the squared norms at the defaults), so a minibatch's gradient points where its
@@ -450,12 +451,12 @@ def clipped_mean(losses: np.ndarray, grads: dict, quantile: float) -> tuple[np.n
     Computed on the host in float64 from the whole minibatch, so it does not depend on how the
     batch was cut over devices."""
     leaves = {k: np.asarray(v, np.float64) for k, v in grads.items()}
-    n = np.asarray(losses).shape[0]
+    n = next(iter(leaves.values())).shape[0]
     norms = np.sqrt(sum(np.sum(v.reshape(n, -1) ** 2, axis=1) for v in leaves.values()))
     clip = float(np.quantile(norms, quantile))
     scale = np.where(norms > clip, clip / np.maximum(norms, np.finfo(np.float64).tiny), 1.0)
     mean = {k: np.mean(v * scale.reshape((n,) + (1,) * (v.ndim - 1)), axis=0) for k, v in leaves.items()}
-    return np.mean(np.asarray(losses, np.float64)), mean, clip
+    return mean, clip
 
 
 def forward_value_and_grad(fn: Callable, theta: Any) -> tuple[jax.Array, Any]:
@@ -558,7 +559,8 @@ def split_loss_and_grad(
     instead of the gradient of the mean; 0: the gradient of the mean."""
     if clip > 0:
         losses, grads = split_scenario_grads(problem, robot, base, theta, scenarios, parts)
-        loss, grad, _ = clipped_mean(losses, grads, clip)
+        grad, _ = clipped_mean(grads, clip)
+        loss = np.mean(losses.astype(np.float64))
         return jnp.asarray(loss, losses.dtype), {k: jnp.asarray(v, losses.dtype) for k, v in grad.items()}
     results = _on_devices(problem, robot, base, theta, scenarios, parts, per_scenario=False)
     if parts == 1:
@@ -964,21 +966,10 @@ def compare_methods(
     common = dict(batch_size=batch_size, n_train=n_train, n_val=n_val, horizon=horizon, seed=seed, popsize=popsize)
     common["parameters"] = tuple(parameters)
     every = max(1, validate_every // 2)
-    configs = {
-        "grad": TuneConfig(method="grad", iterations=iterations, validate_every=validate_every, **common),
-        **(
-            {
-                "grad_clip": TuneConfig(
-                    method="grad",
-                    iterations=iterations,
-                    validate_every=validate_every,
-                    clip_scenarios=clip_scenarios,
-                    **common,
-                )
-            }
-            if clip_scenarios
-            else {}
-        ),
+    configs = {"grad": TuneConfig(method="grad", iterations=iterations, validate_every=validate_every, **common)}
+    if clip_scenarios:
+        configs["grad_clip"] = dataclasses.replace(configs["grad"], clip_scenarios=clip_scenarios)
+    configs |= {
         "cmaes": TuneConfig(method="cmaes", iterations=generations, validate_every=every, **common),
         "random": TuneConfig(method="random", iterations=generations, validate_every=every, **common),
         # The smoothed gradient (forward rollouts only) gets the gradient-free methods' budget.

@@ -230,9 +230,8 @@ def summarize_study(runs: list[dict], parameter_sets: dict, n_test: int) -> dict
             # Paired by seed (same training, validation and held-out sets): the seeds' sets differ,
             # so this interval is the one that compares the methods.
             mean, lo, hi = t_interval([s["grad_test_loss"] - s["cmaes_test_loss"] for s in per_seed])
-            suffix = "" if run == "grad" else run[len("grad") :]
-            row[f"grad{suffix}_vs_cmaes"] = per_seed
-            row[f"grad{suffix}_minus_cmaes_test_loss"] = {"mean": mean, "ci95": [lo, hi]}
+            row[f"{run}_vs_cmaes"] = per_seed
+            row[f"{run}_minus_cmaes_test_loss"] = {"mean": mean, "ci95": [lo, hi]}
         rows.append(row)
     return {"rows": rows, "n_test": n_test}
 
@@ -266,12 +265,9 @@ def format_study(study: dict) -> str:
                 f"{cell['test_loss_mean']:>12.4f} [{lo:.4f}, {hi:.4f}]"
                 f"{cell['success_rate']:>10.4f} [{slo:.4f}, {shi:.4f}]"
             )
-        for run in GRADIENT_RUNS:
-            suffix = "" if run == "grad" else run[len("grad") :]
-            if f"grad{suffix}_vs_cmaes" not in row:
-                continue
+        for run in (r for r in GRADIENT_RUNS if f"{r}_vs_cmaes" in row):
             parts = []
-            for s in row[f"grad{suffix}_vs_cmaes"]:
+            for s in row[f"{run}_vs_cmaes"]:
                 f = s["fraction_of_cmaes_rollouts"]
                 if f is None:
                     parts.append(f"seed {s['seed']}: not reached")
@@ -279,7 +275,7 @@ def format_study(study: dict) -> str:
                     parts.append(f"seed {s['seed']}: 0 (CMA-ES no better than the defaults)")
                 else:
                     parts.append(f"seed {s['seed']}: {f:.3f}")
-            d = row[f"grad{suffix}_minus_cmaes_test_loss"]
+            d = row[f"{run}_minus_cmaes_test_loss"]
             lines.append(
                 f"{'':<16}{run} - CMA-ES held-out loss, paired by seed: {d['mean']:+.4f} "
                 f"[{d['ci95'][0]:+.4f}, {d['ci95'][1]:+.4f}]; fraction of CMA-ES's rollouts {run} needed "
@@ -624,10 +620,9 @@ def gradient_spread(
     rng = np.random.default_rng(seed)
     picks = [np.sort(rng.choice(n, size=batch_size, replace=False)) for _ in range(draws)]
     full_mean = grads.mean(0)
-    zeros = np.zeros(n)
 
     def estimate(g: np.ndarray, q: float | None) -> np.ndarray:
-        return g.mean(0) if q is None else clipped_mean(zeros[: len(g)], {"g": g}, q)[1]["g"]
+        return g.mean(0) if q is None else clipped_mean({"g": g}, q)[0]["g"]
 
     estimators = {}
     for name, q in (("mean", None), *((f"clip {q:g}", q) for q in quantiles)):

@@ -295,10 +295,9 @@ def test_scenario_gradients_in_forward_mode_are_those_of_reverse_mode(key):
 def test_clipped_mean_bounds_every_scenario_against_the_raw_gradients():
     rng = np.random.default_rng(0)
     grads = {"a": rng.normal(size=(9, 2)) * np.arange(1, 10)[:, None] ** 2, "b": rng.normal(size=(9,))}
-    losses = rng.normal(size=9)
     norms = np.sqrt(np.sum(grads["a"] ** 2, axis=1) + grads["b"] ** 2)
-    loss, mean, clip = tu.clipped_mean(losses, grads, 0.5)
-    assert loss == pytest.approx(losses.mean()) and clip == pytest.approx(np.median(norms))
+    mean, clip = tu.clipped_mean(grads, 0.5)
+    assert clip == pytest.approx(np.median(norms))
     # Scenario by scenario: below the clip unchanged, above it scaled to the clip, same direction.
     scaled = {k: [] for k in grads}
     for i in range(9):
@@ -309,12 +308,12 @@ def test_clipped_mean_bounds_every_scenario_against_the_raw_gradients():
     for k in grads:
         np.testing.assert_allclose(mean[k], np.mean(scaled[k], axis=0), rtol=1e-12)
     # The top quantile clips nothing: the plain mean.
-    _, plain, _ = tu.clipped_mean(losses, grads, 1.0)
+    plain, _ = tu.clipped_mean(grads, 1.0)
     for k in grads:
         np.testing.assert_allclose(plain[k], grads[k].mean(0), rtol=1e-12)
     # A zero gradient stays zero (no division by its norm).
     zero = {"a": np.zeros((3, 2)), "b": np.zeros(3)}
-    assert all(np.all(v == 0) for v in tu.clipped_mean(np.zeros(3), zero, 0.5)[1].values())
+    assert all(np.all(v == 0) for v in tu.clipped_mean(zero, 0.5)[0].values())
 
 
 def _small_config(**changes) -> tu.TuneConfig:
@@ -398,8 +397,8 @@ def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_t
         np.testing.assert_allclose(grads[name][:2].mean(0), grad[name], rtol=1e-4, atol=1e-7)
 
     loss, grad = tu.split_loss_and_grad(EXACT, robot, base, theta, batch, 2, clip=0.5)
-    expected_loss, expected, _ = tu.clipped_mean(losses, grads, 0.5)
-    assert float(loss) == pytest.approx(expected_loss, rel=1e-6)
+    expected, _ = tu.clipped_mean(grads, 0.5)
+    assert float(loss) == pytest.approx(np.mean(losses), rel=1e-6)
     for name in theta:
         np.testing.assert_allclose(grad[name], expected[name], rtol=1e-6, atol=1e-9)
 
@@ -408,8 +407,7 @@ def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_t
 
     # Clipping happened, and over the four scenarios: not the plain mean, not the slices' clips.
     plain = {k: v.mean(0) for k, v in grads.items()}
-    halves = [(losses[i : i + 2], {k: v[i : i + 2] for k, v in grads.items()}) for i in (0, 2)]
-    per_slice = [tu.clipped_mean(h[0], h[1], 0.5)[1] for h in halves]
+    per_slice = [tu.clipped_mean({k: v[i : i + 2] for k, v in grads.items()}, 0.5)[0] for i in (0, 2)]
     sliced = {k: (per_slice[0][k] + per_slice[1][k]) / 2 for k in theta}
     for other in (plain, sliced):
         assert np.linalg.norm(flat(grad) - flat(other)) > 1e-3 * np.linalg.norm(flat(other))
