@@ -17,6 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxmobman import trig
 from jaxmobman._util import perp, safe_sqrt
 from jaxmobman.robot import Robot
 
@@ -44,7 +45,9 @@ def arm_terms(robot: Robot, q: jax.Array) -> ArmTerms:
     theta = q[4]
     a1 = theta + q[0]
     a2 = a1 + q[1]
-    c, s = jnp.cos(theta), jnp.sin(theta)
+    s, c = trig.sincos(theta)
+    s1, c1 = trig.sincos(a1)
+    s2, c2 = trig.sincos(a2)
     m0, m1 = robot.arm_mount[0], robot.arm_mount[1]
     l1, l2 = robot.link_lengths[0], robot.link_lengths[1]
     return ArmTerms(
@@ -52,10 +55,10 @@ def arm_terms(robot: Robot, q: jax.Array) -> ArmTerms:
         s=s,
         mx=c * m0 - s * m1,
         my=s * m0 + c * m1,
-        l1x=l1 * jnp.cos(a1),
-        l1y=l1 * jnp.sin(a1),
-        l2x=l2 * jnp.cos(a2),
-        l2y=l2 * jnp.sin(a2),
+        l1x=l1 * c1,
+        l1y=l1 * s1,
+        l2x=l2 * c2,
+        l2y=l2 * s2,
     )
 
 
@@ -107,8 +110,8 @@ def input_matrix(robot: Robot, q: jax.Array) -> jax.Array:
     rows = [
         [one, zero, zero, zero],
         [zero, one, zero, zero],
-        [zero, zero, jnp.cos(theta), zero],
-        [zero, zero, jnp.sin(theta), zero],
+        [zero, zero, trig.cos(theta), zero],
+        [zero, zero, trig.sin(theta), zero],
         [zero, zero, zero, one],
         [zero, zero, one / r, b / r],
         [zero, zero, one / r, -b / r],

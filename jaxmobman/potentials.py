@@ -29,6 +29,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxmobman import trig
 from jaxmobman._util import perp, safe_div, safe_norm
 from jaxmobman.kinematics import jacobian_bar, manipulability
 from jaxmobman.robot import Robot
@@ -152,7 +153,7 @@ def manipulability_potential(robot: Robot, q: jax.Array, eps: float = 1e-4) -> j
     """
     jb = jacobian_bar(robot, q)
     gram = jb @ jb.T
-    w_arm = robot.link_lengths[0] * robot.link_lengths[1] * jnp.sin(q[1])
+    w_arm = robot.link_lengths[0] * robot.link_lengths[1] * trig.sin(q[1])
     return -0.5 * jnp.log(gram[0, 0] * gram[1, 1] - gram[0, 1] * gram[1, 0] + eps) - 0.5 * jnp.log(w_arm**2 + eps)
 
 
@@ -183,7 +184,7 @@ def potentials(robot: Robot, q: jax.Array, obstacles: jax.Array, mask: jax.Array
 
 def arm_manipulability(robot: Robot, q: jax.Array) -> jax.Array:
     r"""The arm's own manipulability :math:`|w_b| = l_1 l_2 |\sin q_{b2}|` [m²]: 0 stretched or folded."""
-    return robot.link_lengths[0] * robot.link_lengths[1] * jnp.abs(jnp.sin(q[1]))
+    return robot.link_lengths[0] * robot.link_lengths[1] * jnp.abs(trig.sin(q[1]))
 
 
 def manipulability_indicator(w: jax.Array, w_arm: jax.Array, params: PotentialParams) -> jax.Array:

@@ -31,6 +31,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxmobman import trig
 from jaxmobman._util import unstack
 from jaxmobman.plants.protocol import PlantOutput
 from jaxmobman.robot import Robot
@@ -74,9 +75,9 @@ def unicycle_step(pose: jax.Array, v: jax.Array, omega: jax.Array, h: float) -> 
 def unicycle_step_xy(x, y, theta, v, omega, h: float):
     """:func:`unicycle_step` on scalars: ``(x, y, theta)`` after ``h`` [s]."""
     half = 0.5 * omega * h
-    chord = v * h * jnp.sinc(half / jnp.pi)  # sin(half)/half, smooth at 0
-    mid = theta + half
-    return x + chord * jnp.cos(mid), y + chord * jnp.sin(mid), theta + omega * h
+    chord = v * h * trig.sin_over(half)  # sin(half)/half, smooth at 0
+    sin_mid, cos_mid = trig.sincos(theta + half)
+    return x + chord * cos_mid, y + chord * sin_mid, theta + omega * h
 
 
 @dataclasses.dataclass(frozen=True)
