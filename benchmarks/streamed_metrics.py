@@ -12,9 +12,7 @@ compilation apart.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -23,57 +21,21 @@ if str(HERE.parent) not in sys.path:
 
 
 def run(n: int = 4096, horizon: int = 2000, chunk: int = 1024, repeats: int = 5, log=print) -> dict:
-    import jax
-
     import jaxmobman as jm
-    from jaxmobman.closed_loop import _batched, _rollout, _round_chunk
+    from benchmarks import alternate, describe
+    from jaxmobman.closed_loop import _rollout
     from jaxmobman.metrics import rollout_metrics, scenario_metrics
-    from jaxmobman.scenario import GeneratorConfig, random_scenarios
 
-    plant, controller, robot, gains = jm.KinematicPlant(), jm.PaperController(), jm.Robot(), jm.Gains()
-    size = _round_chunk(chunk)
-    config = GeneratorConfig(horizon=horizon)
-    chunks = [random_scenarios(jax.random.key(0), size, config, robot, start=s) for s in range(0, n, size)]
-    devices = jax.local_devices()
-    per = size // len(devices)
+    plant, controller = jm.KinematicPlant(), jm.PaperController()
     forms = {
-        "streamed": lambda sc, r, g: rollout_metrics(plant, controller, r, g, sc),
-        "stored": lambda sc, r, g: scenario_metrics(r, _rollout(plant, controller, r, g, sc), sc.dt),
+        "streamed": (lambda sc, r, g: rollout_metrics(plant, controller, r, g, sc), None),
+        "stored": (lambda sc, r, g: scenario_metrics(r, _rollout(plant, controller, r, g, sc), sc.dt), None),
     }
-    timed, record = {}, {"n": len(chunks) * size, "horizon": horizon, "chunk": size, "devices": len(devices)}
-    for name, fn in forms.items():
-        batched = _batched(fn, 2)
-        shared = [jax.device_put((robot, gains), d) for d in devices]
-        t0 = time.perf_counter()
-        compiled = [
-            batched.lower(jax.device_put(chunks[0][:per], d), *shared[i]).compile() for i, d in enumerate(devices)
-        ]
-        record[f"{name}_compile_s"] = time.perf_counter() - t0
-        placed = [[jax.device_put(c[i * per : (i + 1) * per], d) for i, d in enumerate(devices)] for c in chunks]
-
-        def sweep(compiled=compiled, placed=placed, shared=shared):
-            for parts in placed:
-                jax.block_until_ready([compiled[i](x, *shared[i]) for i, x in enumerate(parts)])
-
-        sweep()  # warm-up
-        timed[name] = (sweep, [])
-    for _ in range(repeats):  # alternately, so both meet the same moments of a noisy machine
-        for sweep, rates in timed.values():
-            t0 = time.perf_counter()
-            sweep()
-            rates.append(record["n"] * horizon / (time.perf_counter() - t0))
-    for name, (_, rates) in timed.items():
-        record[f"{name}_env_steps_per_s"] = max(rates)
-        record[f"{name}_env_steps_per_s_median"] = statistics.median(rates)
-        record[f"{name}_env_steps_per_s_all"] = rates
+    record = alternate(forms, n, horizon, chunk, repeats)
+    for name in forms:
+        del record[f"{name}_results"]
     record["ratio_streamed_vs_stored"] = record["streamed_env_steps_per_s"] / record["stored_env_steps_per_s"]
-    log(
-        f"N = {record['n']}, T = {horizon}, chunks of {size} on {len(devices)} device(s), best of {repeats}: "
-        f"streamed {record['streamed_env_steps_per_s'] / 1e6:.2f} M control steps/s, "
-        f"stored {record['stored_env_steps_per_s'] / 1e6:.2f} M ({record['ratio_streamed_vs_stored']:.2f}x); "
-        f"medians {record['streamed_env_steps_per_s_median'] / 1e6:.2f} M and "
-        f"{record['stored_env_steps_per_s_median'] / 1e6:.2f} M"
-    )
+    log(describe(record, "streamed", "stored", repeats))
     return record
 
 

@@ -1,0 +1,81 @@
+"""The sweep program with ``jaxmobman.trig``'s sines and cosines against the C library's, side by side
+in one process (``python benchmarks/trig.py [--n 2048] [--horizon 1000] [--chunk 1024] [--repeats 10]
+[--out FILE]``).
+
+Both programs are a sweep's chunk program of the default controller on the kinematic plant, split
+over every device as a sweep splits it: as the package traces it (``vectorised``), and traced with
+``jnp.sin`` and ``jnp.cos`` in place of ``trig.sincos``'s polynomials (``libm``: XLA's CPU backend
+makes each a call of the C library's scalar ``sinf`` or ``cosf``). They run alternately,
+``--repeats`` times each over the same pre-drawn scenarios; the best and median rates, compilation
+apart, and the largest difference of any metric between the two are printed and written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:
+    sys.path.insert(0, str(HERE.parent))
+
+
+@contextlib.contextmanager
+def c_library_trigonometry():
+    """Trace ``trig.sincos`` as ``jnp.sin`` and ``jnp.cos`` (the form before ``jaxmobman.trig``)."""
+    import jax.numpy as jnp
+
+    from jaxmobman import trig
+
+    kept = trig._reduced
+    trig._reduced = lambda x: (jnp.sin(x), jnp.cos(x))
+    try:
+        yield
+    finally:
+        trig._reduced = kept
+
+
+def run(n: int = 2048, horizon: int = 1000, chunk: int = 1024, repeats: int = 10, log=print) -> dict:
+    import jax
+
+    import jaxmobman as jm
+    from benchmarks import alternate, describe
+    from jaxmobman.sweep import sweep_function
+
+    fn = sweep_function(jm.KinematicPlant(), jm.PaperController(), jm.GeneratorConfig().dt)
+    record = alternate({"libm": (fn, c_library_trigonometry), "vectorised": (fn, None)}, n, horizon, chunk, repeats)
+    pairs = zip(jax.tree.leaves(record.pop("libm_results")), jax.tree.leaves(record.pop("vectorised_results")))
+    record["max_metric_difference"] = max(
+        float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)))) for a, b in pairs
+    )
+    record["ratio_vectorised_vs_libm"] = record["vectorised_env_steps_per_s"] / record["libm_env_steps_per_s"]
+    log(
+        f"{describe(record, 'vectorised', 'libm', repeats)}; "
+        f"largest metric difference {record['max_metric_difference']:.2g}"
+    )
+    return record
+
+
+def main(argv: list[str] | None = None) -> int:
+    from jaxmobman.cli import _positive_int, configure_host_devices  # stdlib only until called
+
+    parser = argparse.ArgumentParser(prog="benchmarks/trig.py", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--n", type=_positive_int("--n"), default=2048)
+    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=1000)
+    parser.add_argument("--chunk", type=_positive_int("--chunk"), default=1024)
+    parser.add_argument("--repeats", type=_positive_int("--repeats"), default=10)
+    parser.add_argument("--out", default="runs/bench_trig.json")
+    args = parser.parse_args(argv)
+    configure_host_devices()  # one device per core, as a sweep has (no compilation cache: compile times stay)
+    record = run(args.n, args.horizon, args.chunk, args.repeats)
+    from benchmarks import write_record
+
+    return write_record(args.out, record)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
