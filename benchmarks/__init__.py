@@ -80,3 +80,20 @@ def describe(record: dict, first: str, second: str, repeats: int) -> str:
         f"best of {repeats}: {first} {best[0]:.2f} M control steps/s, {second} {best[1]:.2f} M "
         f"({best[0] / best[1]:.2f}x); medians {median[0]:.2f} M and {median[1]:.2f} M"
     )
+
+
+def side_by_side_main(argv, prog: str, doc: str, run, out: str, **defaults) -> int:
+    """The command of a script of :func:`alternate`: ``--n``, ``--horizon``, ``--chunk``,
+    ``--repeats`` (``defaults`` for each) and ``--out`` (default ``out``); runs ``run(n, horizon,
+    chunk, repeats)`` on one device per core, as a sweep has, and writes its record."""
+    import argparse
+
+    from jaxmobman.cli import _positive_int, configure_host_devices  # stdlib only until called
+
+    parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
+    for flag in ("n", "horizon", "chunk", "repeats"):
+        parser.add_argument(f"--{flag}", type=_positive_int(f"--{flag}"), default=defaults[flag])
+    parser.add_argument("--out", default=out)
+    args = parser.parse_args(argv)
+    configure_host_devices()  # no compilation cache: compile times stay compile times
+    return write_record(args.out, run(args.n, args.horizon, args.chunk, args.repeats))

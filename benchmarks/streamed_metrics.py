@@ -11,7 +11,6 @@ compilation apart.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -40,20 +39,19 @@ def run(n: int = 4096, horizon: int = 2000, chunk: int = 1024, repeats: int = 5,
 
 
 def main(argv: list[str] | None = None) -> int:
-    from jaxmobman.cli import _positive_int, configure_host_devices  # stdlib only until called
+    from benchmarks import side_by_side_main
 
-    parser = argparse.ArgumentParser(prog="benchmarks/streamed_metrics.py", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--n", type=_positive_int("--n"), default=4096)
-    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=2000)
-    parser.add_argument("--chunk", type=_positive_int("--chunk"), default=1024)
-    parser.add_argument("--repeats", type=_positive_int("--repeats"), default=5)
-    parser.add_argument("--out", default="runs/bench_streamed.json")
-    args = parser.parse_args(argv)
-    configure_host_devices()  # one device per core, as a sweep has (no compilation cache: compile times stay)
-    record = run(args.n, args.horizon, args.chunk, args.repeats)
-    from benchmarks import write_record
-
-    return write_record(args.out, record)
+    return side_by_side_main(
+        argv,
+        "benchmarks/streamed_metrics.py",
+        __doc__,
+        run,
+        "runs/bench_streamed.json",
+        n=4096,
+        horizon=2000,
+        chunk=1024,
+        repeats=5,
+    )
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ apart, and the largest difference of any metric between the two are printed and 
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import sys
 from pathlib import Path
@@ -61,20 +60,11 @@ def run(n: int = 2048, horizon: int = 1000, chunk: int = 1024, repeats: int = 10
 
 
 def main(argv: list[str] | None = None) -> int:
-    from jaxmobman.cli import _positive_int, configure_host_devices  # stdlib only until called
+    from benchmarks import side_by_side_main
 
-    parser = argparse.ArgumentParser(prog="benchmarks/trig.py", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--n", type=_positive_int("--n"), default=2048)
-    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=1000)
-    parser.add_argument("--chunk", type=_positive_int("--chunk"), default=1024)
-    parser.add_argument("--repeats", type=_positive_int("--repeats"), default=10)
-    parser.add_argument("--out", default="runs/bench_trig.json")
-    args = parser.parse_args(argv)
-    configure_host_devices()  # one device per core, as a sweep has (no compilation cache: compile times stay)
-    record = run(args.n, args.horizon, args.chunk, args.repeats)
-    from benchmarks import write_record
-
-    return write_record(args.out, record)
+    return side_by_side_main(
+        argv, "benchmarks/trig.py", __doc__, run, "runs/bench_trig.json", n=2048, horizon=1000, chunk=1024, repeats=10
+    )
 
 
 if __name__ == "__main__":
