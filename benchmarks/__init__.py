@@ -18,13 +18,14 @@ def write_record(out: str | Path, record: dict) -> int:
     return 0
 
 
-def alternate(forms: dict, n: int, horizon: int, chunk: int, repeats: int) -> dict:
+def alternate(forms: dict, n: int, horizon: int, chunk: int, repeats: int) -> tuple[dict, dict]:
     """Time sweep chunk programs side by side, alternately, over the same pre-drawn scenarios.
 
     ``forms`` maps a name to ``(fn, tracing)``: ``fn(scenario, robot, gains)`` a single-scenario
     function, ``tracing`` a context manager factory entered while it is traced and compiled (or
-    None). Each is split over every device as a sweep splits a chunk of ``chunk``. The record holds
-    each form's compile time, best and median rate (control steps/s) and every rate.
+    None). Each is split over every device as a sweep splits a chunk of ``chunk``. Returns
+    ``(record, results)``: the record holds each form's compile time, best and median rate (control
+    steps/s) and every rate; ``results`` each form's outputs (a list per chunk of a list per device).
     """
     import jax
 
@@ -38,7 +39,11 @@ def alternate(forms: dict, n: int, horizon: int, chunk: int, repeats: int) -> di
     chunks = [random_scenarios(jax.random.key(0), size, config, robot, start=s) for s in range(0, n, size)]
     devices = jax.local_devices()
     per = size // len(devices)
-    timed, record = {}, {"n": len(chunks) * size, "horizon": horizon, "chunk": size, "devices": len(devices)}
+    timed, results, record = (
+        {},
+        {},
+        {"n": len(chunks) * size, "horizon": horizon, "chunk": size, "devices": len(devices)},
+    )
     for name, (fn, tracing) in forms.items():
         jax.clear_caches()  # every form traced afresh, under its own context
         batched = _batched(fn, 2)
@@ -56,7 +61,7 @@ def alternate(forms: dict, n: int, horizon: int, chunk: int, repeats: int) -> di
                 jax.block_until_ready([compiled[i](x, *shared[i]) for i, x in enumerate(parts)]) for parts in placed
             ]
 
-        record[f"{name}_results"] = sweep()  # the warm-up; its results, for the caller to compare
+        results[name] = sweep()  # the warm-up
         timed[name] = (sweep, [])
     for _ in range(repeats):  # alternately, so every form meets the same moments of a noisy machine
         for sweep, rates in timed.values():
@@ -67,7 +72,7 @@ def alternate(forms: dict, n: int, horizon: int, chunk: int, repeats: int) -> di
         record[f"{name}_env_steps_per_s"] = max(rates)
         record[f"{name}_env_steps_per_s_median"] = statistics.median(rates)
         record[f"{name}_env_steps_per_s_all"] = rates
-    return record
+    return record, results
 
 
 def describe(record: dict, first: str, second: str, repeats: int) -> str:

@@ -30,9 +30,7 @@ def run(n: int = 4096, horizon: int = 2000, chunk: int = 1024, repeats: int = 5,
         "streamed": (lambda sc, r, g: rollout_metrics(plant, controller, r, g, sc), None),
         "stored": (lambda sc, r, g: scenario_metrics(r, _rollout(plant, controller, r, g, sc), sc.dt), None),
     }
-    record = alternate(forms, n, horizon, chunk, repeats)
-    for name in forms:
-        del record[f"{name}_results"]
+    record, _ = alternate(forms, n, horizon, chunk, repeats)
     record["ratio_streamed_vs_stored"] = record["streamed_env_steps_per_s"] / record["stored_env_steps_per_s"]
     log(describe(record, "streamed", "stored", repeats))
     return record

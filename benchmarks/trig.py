@@ -46,8 +46,9 @@ def run(n: int = 2048, horizon: int = 1000, chunk: int = 1024, repeats: int = 10
     from jaxmobman.sweep import sweep_function
 
     fn = sweep_function(jm.KinematicPlant(), jm.PaperController(), jm.GeneratorConfig().dt)
-    record = alternate({"libm": (fn, c_library_trigonometry), "vectorised": (fn, None)}, n, horizon, chunk, repeats)
-    pairs = zip(jax.tree.leaves(record.pop("libm_results")), jax.tree.leaves(record.pop("vectorised_results")))
+    forms = {"libm": (fn, c_library_trigonometry), "vectorised": (fn, None)}
+    record, results = alternate(forms, n, horizon, chunk, repeats)
+    pairs = zip(jax.tree.leaves(results["libm"]), jax.tree.leaves(results["vectorised"]))
     record["max_metric_difference"] = max(
         float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)))) for a, b in pairs
     )

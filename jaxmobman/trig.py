@@ -15,7 +15,7 @@ with their neighbours:
 
 In float32 the absolute error is at most :math:`10^{-7}` (about 1.5 units in the last place away
 from the zeros) for :math:`|x| \le 10^4`, against the C library's :math:`3 \cdot 10^{-8}`
-(``tests/test_kinematics.py`` checks it against float64). The angles of a rollout stay far inside
+(``tests/test_trig.py`` checks it against float64). The angles of a rollout stay far inside
 that range. Other dtypes (float64 under ``jax_enable_x64``, for the derivative checks) take
 ``jnp.sin`` and ``jnp.cos`` as they are. The derivative is the exact one of the functions approximated
 (``d sin = cos dx``, ``d cos = -sin dx``), by a ``custom_jvp``, not the polynomial's own.
@@ -36,10 +36,9 @@ _TWO_OVER_PI = float(np.float32(2.0 / np.pi))
 _S1, _S2, _S3 = -1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4
 #: cos r = 1 - z/2 + z^2 (C1 + z (C2 + z C3)) (Cephes cosf).
 _C1, _C2, _C3 = 4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5
-#: Below this |a|, sin(a)/a is its Taylor series to a^8: relative error < 3e-11 in float32,
-#: below float64's rounding under 1e-3.
-_SINC_SERIES = {"float32": 0.5}
-_SINC_SERIES_OTHER = 1e-3
+#: Below these |a|, sin(a)/a is its Taylor series to a^8: relative error < 3e-11 in float32 (below
+#: 0.5), below float64's rounding (below 1e-3).
+_SINC_SERIES_FLOAT32, _SINC_SERIES_OTHER = 0.5, 1e-3
 
 
 def _reduced(x: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -84,9 +83,10 @@ def cos(x: jax.Array) -> jax.Array:
 
 
 def sin_over(a: jax.Array) -> jax.Array:
-    """``sin(a)/a``, 1 at 0, smooth (its Taylor series below ``|a|`` = 0.5, the quotient above)."""
+    """``sin(a)/a``, 1 at 0, smooth (its Taylor series below ``|a|`` = 0.5 in float32, 1e-3 in
+    other dtypes; the quotient above)."""
     a = jnp.asarray(a)
-    small = jnp.abs(a) < _SINC_SERIES.get(a.dtype.name, _SINC_SERIES_OTHER)
+    small = jnp.abs(a) < (_SINC_SERIES_FLOAT32 if a.dtype == jnp.float32 else _SINC_SERIES_OTHER)
     a2 = a * a
     series = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0 * (1.0 - a2 / 42.0 * (1.0 - a2 / 72.0)))
     safe = jnp.where(small, jnp.ones_like(a), a)  # no 0/0 in the branch not taken, nor in its gradient
