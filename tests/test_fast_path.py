@@ -48,9 +48,10 @@ def test_fast_controller_gives_the_reference_trajectories(x64, key, layout, form
 
 def test_ordered_sum_is_a_sum_and_independent_of_batching(rng):
     x = jnp.asarray(rng.normal(size=(37, 5)).astype(np.float32))
-    np.testing.assert_allclose(ordered_sum(x), np.sum(np.asarray(x, np.float64), axis=0), rtol=1e-5)
-    per_column = jnp.stack([ordered_sum(x[:, j]) for j in range(5)])
-    np.testing.assert_array_equal(jax.vmap(ordered_sum, in_axes=1)(x), per_column)
+    summed = jax.jit(ordered_sum)  # op by op, its slices and sums took 15 s to dispatch here
+    np.testing.assert_allclose(summed(x), np.sum(np.asarray(x, np.float64), axis=0), rtol=1e-5)
+    per_column = jnp.stack([summed(x[:, j]) for j in range(5)])
+    np.testing.assert_array_equal(jax.jit(jax.vmap(ordered_sum, in_axes=1))(x), per_column)
     assert float(ordered_sum(jnp.zeros((0,)))) == 0.0
 
 

@@ -134,7 +134,7 @@ def test_cotangent_fences_change_no_value_and_show_only_under_differentiation():
     assert np.all(np.isnan(jax.grad(lambda x: f(x, jnp.any(x > 10.0)))(x)))
 
 
-def test_the_tuning_gradient_fences_the_pseudo_inverse(key):
+def test_the_tuning_gradient_fences_the_values_many_kernels_read(key):
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 2, 3)
     theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
@@ -144,7 +144,10 @@ def test_the_tuning_gradient_fences_the_pseudo_inverse(key):
             "cond["
         )
 
-    assert conds(tu.Problem()) > conds(tu.Problem(fence_cotangents=False))
+    # Five fences a step: the pseudo-inverse, the constraints' context, the tangential command's
+    # inputs and its result, and the two terms the alpha scaling reads (each at least one cond).
+    assert conds(tu.Problem(fence_cotangents=False)) == 0
+    assert conds(tu.Problem()) >= 5
 
 
 @pytest.mark.slow

@@ -26,7 +26,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import jax
 import jax.numpy as jnp
 
-from jaxmobman._util import safe_div, safe_sqrt
+from jaxmobman._util import cotangent_fence, safe_div, safe_sqrt
 from jaxmobman.kinematics import ArmTerms, arm_terms, manipulability_minors
 from jaxmobman.potentials import FAR
 from jaxmobman.robot import Robot
@@ -62,14 +62,19 @@ def make_context(
     clearance = jnp.where(mask, dist - robot.platform_radius, FAR)
     minors = manipulability_minors(arm).minors
     det = sum(m * m for m in minors)
+    # Read by every constraint's indicator, potential, gradient and damper: in reverse mode their
+    # cotangents are computed once (_util.cotangent_fence; README, performance).
+    clearance, n_dot_h, manipulability, arm_manipulability, nx, ny = cotangent_fence(
+        (clearance, nx * arm.c + ny * arm.s, safe_sqrt(det), jnp.abs(minors[0]), nx, ny)
+    )
     return Context(
         robot=robot,
         gains=gains,
         q=q,
         clearance=clearance,
-        n_dot_h=nx * arm.c + ny * arm.s,
-        manipulability=safe_sqrt(det),
-        arm_manipulability=jnp.abs(minors[0]),
+        n_dot_h=n_dot_h,
+        manipulability=manipulability,
+        arm_manipulability=arm_manipulability,
         obstacles=obstacles,
         mask=mask,
         arm=arm,

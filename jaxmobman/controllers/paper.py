@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxmobman import arbitration, constraints, linalg, setpoint
-from jaxmobman._util import ordered_sum, safe_div, safe_norm
+from jaxmobman._util import cotangent_fence, ordered_sum, safe_div, safe_norm
 from jaxmobman.constraints import (
     Context,
     JointLimitConstraint,
@@ -255,9 +255,12 @@ class PaperController:
 
         # The obstacle's tangential component, and u_red = (I - J̄*J̄) u0.
         u_t, sign = self._tangential_input(robot, gains, state, ctx, weights, filt.xi_dot_f)
-        u0 = -gains.K * grad_n + tangential_command(
-            grad_n, u_t, gains.K, gains.tangential_gain, self._tangent_eps(gains)
+        # Fenced, its inputs and its result (_util.cotangent_fence): in reverse mode XLA otherwise
+        # recomputes their cotangents in every kernel of the projection that reads them.
+        u_tan = tangential_command(
+            *cotangent_fence((grad_n, u_t)), gains.K, gains.tangential_gain, self._tangent_eps(gains)
         )
+        u0 = -gains.K * grad_n + cotangent_fence(u_tan)
         u_red = form.matvec(null, u0)
 
         return LawTerms(
@@ -410,7 +413,9 @@ class PaperController:
 
     def _finish(self, robot: Robot, gains: Gains, state: ControllerState, law: LawTerms, dt: float):
         """alpha scaling, the control law u = u_p + alpha u_red, the last guard, and the outputs."""
-        u_p, u_red = law.u_p, law.u_red
+        # Read by the alpha scaling, the acceleration bound, the law and both guards: in reverse
+        # mode their cotangents are computed once (_util.cotangent_fence; README, performance).
+        u_p, u_red = cotangent_fence((law.u_p, law.u_red))
         if self.damped_alpha:
             a_scale = alpha_scale(u_p, u_red, law.bounds[1], law.bounds[0])
         else:
