@@ -144,10 +144,12 @@ def test_the_tuning_gradient_fences_the_values_many_kernels_read(key):
             "cond["
         )
 
-    # Five fences a step: the pseudo-inverse, the constraints' context, the tangential command's
-    # inputs and its result, and the two terms the alpha scaling reads (each at least one cond).
+    # Five fences a step, a cond each in the plain scan's gradient: the pseudo-inverse, the
+    # constraints' context, the tangential command's inputs and its result, and the two terms the
+    # alpha scaling reads (under the checkpoint each shows twice: linearised and recomputed).
     assert conds(tu.Problem(fence_cotangents=False)) == 0
-    assert conds(tu.Problem()) >= 5
+    assert conds(tu.Problem(checkpoint=False)) == 5
+    assert conds(tu.Problem()) == 10
 
 
 @pytest.mark.slow
