@@ -59,9 +59,14 @@ def test_a_flooding_client_cannot_starve_another_session(tmp_path, frame):
         jm.KinematicPlant(), record_dir=tmp_path, max_sessions=2, log=lambda s: None, frame_burst=burst
     )
     with RunningServer(server) as rs:
-        # The flood comes from another process, as from another tab or program.
+        # The flood comes from another process, as from another tab or program. It floods until
+        # it is closed, for at most 30 s: on a loaded machine the server reads it more slowly, so
+        # its hundred dropped frames can take longer than the second they take here (a flood of
+        # at most 5 s was once never closed in a loaded run of the whole suite).
         t0 = time.monotonic()
-        flood = subprocess.Popen([sys.executable, FLOOD, rs.url + "/ws", "5", frame], stdout=subprocess.PIPE, text=True)
+        flood = subprocess.Popen(
+            [sys.executable, FLOOD, rs.url + "/ws", "30", frame], stdout=subprocess.PIPE, text=True
+        )
         time.sleep(1.0)
         steps, _, wall = asyncio.run(_steps_during(rs.url, 3.0))
         out, _ = flood.communicate(timeout=60)
