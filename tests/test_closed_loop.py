@@ -59,7 +59,7 @@ def test_summary_rates_agree_with_per_scenario_metrics():
     robot, gains = jm.Robot(), jm.Gains()
     batch = small_batch(6, horizon=300)
     trajs = jm.batch_rollout(PLANT, CTRL, robot, gains, batch)
-    m = jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt))(trajs)
+    m = jax.jit(jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt)))(trajs)
     s = summarize(jax.tree_util.tree_map(np.asarray, m))
     assert s["n"] == 6
     assert s["success_rate"] == pytest.approx(float(np.mean(m.success)))
@@ -177,7 +177,7 @@ def test_streamed_metrics_are_those_of_the_rollout():
     robot, gains = jm.Robot(), jm.Gains()
     batch = jm.random_scenarios(jax.random.key(3), 8, jm.GeneratorConfig(horizon=100, aggressiveness=1.0))
     streamed = jax.jit(jax.vmap(lambda sc: rollout_metrics(PLANT, CTRL, robot, gains, sc)))(batch)
-    stored = jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt))(
+    stored = jax.jit(jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt)))(
         jm.batch_rollout(PLANT, CTRL, robot, gains, batch)
     )
     for name, a, b in zip(stored._fields, stored, streamed):

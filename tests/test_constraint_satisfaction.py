@@ -88,7 +88,7 @@ def test_acceleration_metric_counts_the_first_step_from_rest(short_batch):
     robot, gains, batch = jm.Robot(), jm.Gains(), short_batch
     for controller in (jm.PaperController(), jm.PaperController.original()):
         traj = jm.batch_rollout(PLANT, controller, robot, gains, batch)
-        m = jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt))(traj)
+        m = jax.jit(jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt)))(traj)
         u = np.asarray(traj.u_cmd, np.float64)
         change = np.diff(np.concatenate([np.zeros_like(u[:, :1]), u], axis=1), axis=1)
         ratio = np.abs(change) / batch.dt / np.asarray(robot.u_dot_max)

@@ -46,9 +46,10 @@ def test_redundancy_term_does_not_increase_active_potential(x64, obstacle):
     obstacles = jnp.asarray([obstacle])
     mask = jnp.ones(1, bool)
     state = CTRL.init(robot, gains, q, 1)
+    step = jax.jit(CTRL.step)  # one program for the 80 steps (eager, each primitive compiles apart)
     # Run a few steps so the obstacle constraint becomes active and its transition completes.
     for _ in range(80):
-        state, out = CTRL.step(robot, gains, state, q, jnp.zeros(2), obstacles, mask, 0.01)
+        state, out = step(robot, gains, state, q, jnp.zeros(2), obstacles, mask, 0.01)
     assert int(out.active) == OBSTACLE and float(out.beta) == 1.0
     grad = jax.grad(lambda x: out.weights @ potentials(robot, x, obstacles, mask, gains.potential_params()))(q)
     p_dot = grad @ jm.input_matrix(robot, q) @ out.u_red
@@ -77,6 +78,18 @@ def test_command_realises_the_operational_law_exactly(x64, rng, controller):
         np.testing.assert_allclose(jm.jacobian_bar(robot, q) @ out.u, target, atol=1e-10)
 
 
+@jax.jit
+def _jitted_step(robot, gains, q, obstacle):
+    return _step(robot, gains, q, [0.3, -0.2], obstacle)
+
+
+@jax.jit
+def _jitted_grad(q, gains, robot, obstacle):
+    return jax.grad(lambda q, gains: jnp.sum(_step(robot, gains, q, [0.3, -0.2], obstacle)[1].u), argnums=(0, 1))(
+        q, gains
+    )
+
+
 @pytest.mark.parametrize(
     "q, obstacle",
     [
@@ -90,14 +103,12 @@ def test_command_realises_the_operational_law_exactly(x64, rng, controller):
 def test_singular_and_touching_states_give_finite_commands_and_gradients(q, obstacle):
     robot, gains = jm.Robot(), jm.Gains()
     q = jnp.asarray(q, jnp.float32)
-    _, out = _step(robot, gains, q, [0.3, -0.2], [obstacle])
+    obstacle = jnp.asarray(obstacle, jnp.float32)
+    # Jitted, as a sweep runs it: the five cases share one program each for the step and its gradient.
+    _, out = _jitted_step(robot, gains, q, obstacle)
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(out) if x.dtype != bool)
     assert float(jnp.max(jnp.abs(out.u) / robot.u_max)) <= 1.0 + 1e-6
-
-    def f(q, gains):
-        return jnp.sum(_step(robot, gains, q, [0.3, -0.2], [obstacle])[1].u)
-
-    gq, gg = jax.grad(f, argnums=(0, 1))(q, gains)
+    gq, gg = _jitted_grad(q, gains, robot, obstacle)
     assert np.all(np.isfinite(gq))
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(gg))
 

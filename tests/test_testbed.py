@@ -45,7 +45,7 @@ def test_qp_controllers_keep_every_limit_on_the_raw_trajectory(trajectories, sce
     qb, limits = np.asarray(traj.q[..., :2]), np.asarray(robot.joint_limits)
     assert np.all((qb >= limits[:, 0]) & (qb <= limits[:, 1]))
     # The metrics say the same as the raw trajectory.
-    m = jax.vmap(lambda t: scenario_metrics(robot, t, scenarios.dt))(traj)
+    m = jax.jit(jax.vmap(lambda t: scenario_metrics(robot, t, scenarios.dt)))(traj)
     assert not np.any(np.asarray(m.accel_violation)) and not np.any(np.asarray(m.collision))
     np.testing.assert_allclose(np.asarray(m.max_abs_u_ratio), np.max(np.abs(u) / u_max, axis=(1, 2)), rtol=1e-6)
 
