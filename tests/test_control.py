@@ -10,6 +10,7 @@ from jaxmobman.control import alpha_scale
 from jaxmobman.potentials import MANIPULABILITY, OBSTACLE, potentials
 
 CTRL = jm.PaperController()
+STEP = jax.jit(CTRL.step)  # for tests that run many steps (eager, each primitive compiles apart)
 
 
 def _step(robot, gains, q, xi_dot, obstacles, state=None, dt=0.01):
@@ -46,10 +47,9 @@ def test_redundancy_term_does_not_increase_active_potential(x64, obstacle):
     obstacles = jnp.asarray([obstacle])
     mask = jnp.ones(1, bool)
     state = CTRL.init(robot, gains, q, 1)
-    step = jax.jit(CTRL.step)  # one program for the 80 steps (eager, each primitive compiles apart)
     # Run a few steps so the obstacle constraint becomes active and its transition completes.
     for _ in range(80):
-        state, out = step(robot, gains, state, q, jnp.zeros(2), obstacles, mask, 0.01)
+        state, out = STEP(robot, gains, state, q, jnp.zeros(2), obstacles, mask, 0.01)
     assert int(out.active) == OBSTACLE and float(out.beta) == 1.0
     grad = jax.grad(lambda x: out.weights @ potentials(robot, x, obstacles, mask, gains.potential_params()))(q)
     p_dot = grad @ jm.input_matrix(robot, q) @ out.u_red
@@ -78,16 +78,14 @@ def test_command_realises_the_operational_law_exactly(x64, rng, controller):
         np.testing.assert_allclose(jm.jacobian_bar(robot, q) @ out.u, target, atol=1e-10)
 
 
-@jax.jit
-def _jitted_step(robot, gains, q, obstacle):
-    return _step(robot, gains, q, [0.3, -0.2], obstacle)
+def _command_sum(robot, gains, q, obstacle):
+    return jnp.sum(_step(robot, gains, q, [0.3, -0.2], obstacle)[1].u)
 
 
-@jax.jit
-def _jitted_grad(q, gains, robot, obstacle):
-    return jax.grad(lambda q, gains: jnp.sum(_step(robot, gains, q, [0.3, -0.2], obstacle)[1].u), argnums=(0, 1))(
-        q, gains
-    )
+# Jitted, as a sweep runs them: the five cases below share one program for the step and one for
+# the gradient of its command (eager, each primitive compiles apart).
+_jitted_step = jax.jit(lambda robot, gains, q, obstacle: _step(robot, gains, q, [0.3, -0.2], obstacle))
+_command_sum_grad = jax.jit(jax.grad(_command_sum, argnums=(1, 2)))
 
 
 @pytest.mark.parametrize(
@@ -104,11 +102,10 @@ def test_singular_and_touching_states_give_finite_commands_and_gradients(q, obst
     robot, gains = jm.Robot(), jm.Gains()
     q = jnp.asarray(q, jnp.float32)
     obstacle = jnp.asarray(obstacle, jnp.float32)
-    # Jitted, as a sweep runs it: the five cases share one program each for the step and its gradient.
     _, out = _jitted_step(robot, gains, q, obstacle)
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(out) if x.dtype != bool)
     assert float(jnp.max(jnp.abs(out.u) / robot.u_max)) <= 1.0 + 1e-6
-    gq, gg = _jitted_grad(q, gains, robot, obstacle)
+    gg, gq = _command_sum_grad(robot, gains, q, obstacle)
     assert np.all(np.isfinite(gq))
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(gg))
 
