@@ -3,6 +3,11 @@ import os
 # Hermetic tests: no persistent compilation cache (in this process and in every command a test
 # starts) unless the runner asks for one; tests/test_compile_cache.py names its own folders.
 os.environ.setdefault("JAXMOBMAN_COMPILE_CACHE", "off")
+# One JAX device in every command and notebook a test starts, unless the runner or the test asks
+# for more: with one device per core (the commands' default) each program is compiled once per
+# device, and the suite, which keeps every core busy compiling, would pay for each twice. The
+# tests of several devices name their count (tests/test_fast_path.py, tests/test_tuning_study.py).
+os.environ.setdefault("JAXMOBMAN_HOST_DEVICES", "1")
 
 import jax
 import numpy as np

@@ -85,7 +85,8 @@ def test_no_nan_gradient_at_singular_or_touching_states():
         ]
     )
     # One obstacle in each field's first slot, the other 11 masked: the shapes of the CLI test's
-    # minibatch halves (2 scenarios x 100 steps x 12 slots), so both compile one program.
+    # minibatch halves (2 scenarios x 100 steps x 12 slots), computed as the CLI computes them (the
+    # halves' gradient program, tu._on_devices), so both compile one program.
     first = jnp.asarray([[3.0, 3.0], [3.0, 3.0], [3.0, 3.0], [0.35, 0.0]])[:, None, :]
     obstacles = jnp.concatenate([first, jnp.full((4, 11, 2), 30.0)], axis=1)
     sc = Scenario(
@@ -96,8 +97,7 @@ def test_no_nan_gradient_at_singular_or_touching_states():
     )
     names = tu.all_parameters()  # every gain the paper's controller reads
     theta = tu.gains_to_theta(base, names)
-    for half in (sc[:2], sc[2:]):
-        loss, grad = tu.loss_and_grad(tu.Problem(), robot, base, theta, half)
+    for loss, grad in tu._on_devices(tu.Problem(), robot, base, theta, sc, 2, per_scenario=False):
         assert np.isfinite(float(loss))
         flat = tu.flatten_theta(grad, names)
         assert np.all(np.isfinite(flat))
@@ -390,12 +390,12 @@ def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkey
 
 def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_the_whole_minibatch(key):
     # After the resume tests, whose clipped run compiled the programs this one calls (the same
-    # shapes), and the NaN test, which compiled loss_and_grad on two scenarios.
+    # shapes), and the NaN test, which compiled the gradient of a minibatch half (tu._on_devices).
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 4, 100)
     theta = tu.gains_to_theta(base, tu.all_parameters())
     losses, grads = tu.split_scenario_grads(EXACT, robot, base, theta, batch, 2)
-    loss, grad = tu.loss_and_grad(EXACT, robot, base, theta, batch[:2])
+    loss, grad = tu._on_devices(EXACT, robot, base, theta, batch, 2, per_scenario=False)[0]  # of batch[:2]
     np.testing.assert_allclose(float(np.mean(losses[:2])), float(loss), rtol=1e-6)
     for name in theta:
         assert grads[name].shape == (4, *jnp.shape(theta[name]))

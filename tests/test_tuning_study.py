@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -158,13 +159,16 @@ def test_study_runs_end_to_end_and_resumes(tmp_path):
         "--clip-scenarios",
         "0.5",
     ]
-    first = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    # Two devices (the default suite's other commands run on one, tests/conftest.py): the minibatch
+    # halves of the tuning run on a device each, compiled on a thread each.
+    env = dict(os.environ, JAXMOBMAN_HOST_DEVICES="2")
+    first = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, env=env)
     assert first.returncode == 0, first.stderr[-2000:]
     assert "grad_clip" in json.loads((tmp_path / "study.json").read_text())["rows"][0]["methods"]
     for name in ("study.json", "study_curves.png", "W_K_alpha_max/it2/seed0/held_out_curves.json"):
         assert (tmp_path / name).exists(), name
     before = (tmp_path / "study.json").read_text()
-    again = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    again = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, env=env)
     assert again.returncode == 0, again.stderr[-2000:]
     assert (tmp_path / "study.json").read_text() == before  # the finished runs are read back, not redone
 
