@@ -53,7 +53,10 @@ def slow_scenarios():
         sc, joystick=jnp.asarray(joystick, sc.joystick.dtype), obstacle_mask=jnp.zeros_like(sc.obstacle_mask)
     )
     still = dataclasses.replace(sc, joystick=jnp.zeros_like(sc.joystick))
-    settled = batch_rollout(jm.KinematicPlant(), jm.PaperController(), ROBOT, jm.Gains(), still)
+    # Under the rank promotion the tiers run with (below), a setting JAX traces with: the kinematic
+    # tier's program of this shape is then compiled once, here, for both.
+    with jax.numpy_rank_promotion("allow"):
+        settled = batch_rollout(jm.KinematicPlant(), jm.PaperController(), ROBOT, jm.Gains(), still)
     return dataclasses.replace(sc, q0=settled.q[:, -1])
 
 
