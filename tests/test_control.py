@@ -78,13 +78,18 @@ def test_command_realises_the_operational_law_exactly(x64, rng, controller):
         np.testing.assert_allclose(jm.jacobian_bar(robot, q) @ out.u, target, atol=1e-10)
 
 
+def _toward(robot, gains, q, obstacle):
+    """One step from ``q`` with the set-point of the cases below, next to ``obstacle``."""
+    return _step(robot, gains, q, [0.3, -0.2], obstacle)
+
+
 def _command_sum(robot, gains, q, obstacle):
-    return jnp.sum(_step(robot, gains, q, [0.3, -0.2], obstacle)[1].u)
+    return jnp.sum(_toward(robot, gains, q, obstacle)[1].u)
 
 
 # Jitted, as a sweep runs them: the five cases below share one program for the step and one for
 # the gradient of its command (eager, each primitive compiles apart).
-_jitted_step = jax.jit(lambda robot, gains, q, obstacle: _step(robot, gains, q, [0.3, -0.2], obstacle))
+_jitted_step = jax.jit(_toward)
 _command_sum_grad = jax.jit(jax.grad(_command_sum, argnums=(1, 2)))
 
 
