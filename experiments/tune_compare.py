@@ -69,6 +69,13 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 <= args.clip_scenarios <= 1:
         parser.error(f"--clip-scenarios = {args.clip_scenarios}: expected 0 (off) or a quantile in (0, 1]")
 
+    from jaxmobman.tuning_study import check_study
+
+    try:
+        check_study(args.seeds, args.iterations)
+    except ValueError as exc:
+        parser.error(f"--{exc}")
+
     from jaxmobman.cli import configure_runtime
 
     configure_runtime()
@@ -87,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
             sets[text] = tuning.check_parameters(names)
         except ValueError as exc:
             parser.error(f"--sets: {exc}")
+    try:
+        check_study(args.seeds, args.iterations, sets)
+    except ValueError as exc:
+        parser.error(f"--sets = {args.sets!r}: {exc}")
     study = run_study(
         args.out,
         seeds=args.seeds,

@@ -151,6 +151,7 @@ def run_study(
     """
     from jaxmobman.plots import study_curves_figure
 
+    check_study(seeds, iterations, parameter_sets)
     out = Path(out)
     problem = Problem() if problem is None else problem
     robot = Robot()
@@ -198,6 +199,37 @@ def run_study(
     _write(out / "study.json", study)
     study_curves_figure(runs, out / "study_curves.png")
     return study
+
+
+def check_study(seeds, iterations, parameter_sets: dict | None = None) -> None:
+    """Refuse a study whose intervals would be wrong or empty: ``seeds`` distinct integers >= 0
+    (a seed given twice would count its runs twice), ``iterations`` distinct integers >= 1, and
+    ``parameter_sets`` (None for the default two) at least one set, each of at least one field,
+    whose labels name distinct folders. Raises ValueError naming the field, the value and what
+    was expected."""
+
+    def distinct(name, values, low):
+        values = tuple(values)
+        ok = bool(values) and all(isinstance(v, int) and not isinstance(v, bool) and v >= low for v in values)
+        if not ok or len(set(values)) != len(values):
+            raise ValueError(f"{name} = {values!r}: expected distinct integers >= {low}, at least one")
+
+    distinct("seeds", seeds, 0)
+    distinct("iterations", iterations, 1)
+    if parameter_sets is None:
+        return
+    if not parameter_sets:
+        raise ValueError("parameter_sets = {}: expected at least one parameter set")
+    folders: dict[str, str] = {}
+    for label, fields in parameter_sets.items():
+        if not fields:
+            raise ValueError(f"parameter_sets[{label!r}] = {tuple(fields)!r}: expected at least one field of Gains")
+        other = folders.setdefault(_slug(label), label)
+        if other != label:
+            raise ValueError(
+                f"parameter_sets: labels {other!r} and {label!r} share the folder {_slug(label)!r}: "
+                "expected labels of distinct folders"
+            )
 
 
 def _slug(label: str) -> str:

@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -15,12 +16,14 @@ from jaxmobman.metrics import wilson_interval
 from jaxmobman.tuning_study import (
     _paired,
     _reached,
+    check_study,
     format_controllers,
     format_pareto,
     format_spread,
     format_study,
     gradient_spread,
     precision_gap,
+    run_study,
     summarize_study,
     t_interval,
 )
@@ -135,6 +138,12 @@ def test_experiment_refuses_bad_flags():
     assert bad.returncode == 2 and "--batch-size = 16: expected <= --n = 8" in bad.stderr
     bad = subprocess.run([*script, "--clip-scenarios", "2"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "--clip-scenarios = 2.0: expected 0 (off) or a quantile in (0, 1]" in bad.stderr
+    bad = subprocess.run([*script, "--seeds", "0,1,0"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--seeds = (0, 1, 0): expected distinct integers >= 0" in bad.stderr
+    bad = subprocess.run([*script, "--iterations", "0"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--iterations = (0,): expected distinct integers >= 1" in bad.stderr
+    bad = subprocess.run([*script, "--sets", ";"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "expected at least one parameter set" in bad.stderr
     script = [sys.executable, str(ROOT / "experiments" / "tune_controllers.py")]
     bad = subprocess.run([*script, "--mujoco-iterations", "-1"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "--mujoco-iterations = -1" in bad.stderr
@@ -142,6 +151,22 @@ def test_experiment_refuses_bad_flags():
     assert bad.returncode == 2 and "--mujoco-parameters" in bad.stderr
     bad = subprocess.run([*script, "--mujoco-w-saturation", "nan"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "--mujoco-w-saturation = nan: expected a finite number >= 0" in bad.stderr
+
+
+def test_a_study_refuses_seeds_or_budgets_its_intervals_would_count_twice():
+    check_study((0, 1), (10, 20), {"W": ("W",), "all": ("W", "K")})  # a study it runs
+    for seeds, iterations, sets, message in (
+        ((0, 0), (10,), None, "seeds = (0, 0): expected distinct integers >= 0"),
+        ((-1,), (10,), None, "seeds = (-1,): expected distinct integers >= 0"),
+        ((), (10,), None, "seeds = (): expected distinct integers >= 0, at least one"),
+        ((0,), (10, 10), None, "iterations = (10, 10): expected distinct integers >= 1"),
+        ((0,), (0,), None, "iterations = (0,): expected distinct integers >= 1"),
+        ((0,), (10,), {}, "expected at least one parameter set"),
+        ((0,), (10,), {"W": ()}, "parameter_sets['W'] = (): expected at least one field"),
+        ((0,), (10,), {"W,K": ("W", "K"), "W_K": ("W", "K")}, "share the folder 'W_K'"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            run_study("unused", seeds=seeds, iterations=iterations, parameter_sets=sets)
 
 
 @pytest.mark.slow  # about two minutes: every method's programs compiled at a tiny size
