@@ -81,6 +81,13 @@ def _rate(summary: dict, name: str, digits: int = 4) -> str:
     return f"{summary[f'{name}_rate']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
+def markdown_table(head: list[str], rows) -> str:
+    """A Markdown table of the column titles ``head`` and the rows ``rows`` (lists of cells)."""
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(cells) + " |" for cells in rows]
+    return "\n".join(lines)
+
+
 def ablation_table(rows: list[dict]) -> str:
     """A Markdown table of the study: one row per variant."""
     head = [
@@ -91,10 +98,10 @@ def ablation_table(rows: list[dict]) -> str:
         "max accel ratio p95",
         "accel guard steps",
     ]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for row in rows:
+
+    def cells(row):
         s = row["summary"]
-        cells = [
+        return [
             row["label"],
             *(_rate(s, r) for r in TABLE_RATES),
             f"{s['speed_ratio_mean']:.3f}",
@@ -102,8 +109,8 @@ def ablation_table(rows: list[dict]) -> str:
             f"{s['max_accel_ratio_p95']:.2f}",
             f"{100 * s.get('accel_guard_fraction_mean', 0.0):.2f} %",
         ]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+
+    return markdown_table(head, [cells(row) for row in rows])
 
 
 def run_factorial(
@@ -170,23 +177,27 @@ def hard_table(result: dict[str, dict]) -> str:
     """A Markdown table of :func:`run_hard`: one row per field and form."""
     rates = ("success", "collision", "joint_limit_violation", "tracking_failure", "accel_violation")
     head = ["scenarios", "form", *(r.replace("_", " ") for r in rates), "speed ratio", "max accel ratio p95"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, forms in result.items():
-        for label, s in forms.items():
-            cells = [name, label, *(_rate(s, r, 3) for r in rates)]
-            cells += [f"{s['speed_ratio_mean']:.3f}", f"{s['max_accel_ratio_p95']:.2f}"]
-            lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    rows = [
+        [
+            name,
+            label,
+            *(_rate(s, r, 3) for r in rates),
+            f"{s['speed_ratio_mean']:.3f}",
+            f"{s['max_accel_ratio_p95']:.2f}",
+        ]
+        for name, forms in result.items()
+        for label, s in forms.items()
+    ]
+    return markdown_table(head, rows)
 
 
 def factorial_table(result: dict[str, list[dict]], rates: tuple[str, ...] = ("success", "collision")) -> str:
     """A Markdown table of :func:`run_factorial`: one row per cell, the forms side by side."""
     labels = list(result)
     head = ["obstacle fill", "aggressiveness"] + [f"{r} ({label})" for r in rates for label in labels]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for cells in zip(*(result[label] for label in labels)):
-        first = cells[0]
-        row = [f"{first['obstacle_fill']}", f"{first['aggressiveness']}"]
-        row += [_rate(cell["summary"], r, 3) for r in rates for cell in cells]
-        lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines)
+    rows = [
+        [f"{cells[0]['obstacle_fill']}", f"{cells[0]['aggressiveness']}"]
+        + [_rate(cell["summary"], r, 3) for r in rates for cell in cells]
+        for cells in zip(*(result[label] for label in labels))
+    ]
+    return markdown_table(head, rows)

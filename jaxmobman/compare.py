@@ -93,10 +93,10 @@ def comparison_table(rows: list[dict], paired: dict[str, float] | None = None) -
         "infeasible steps",
         "sweep [M steps/s]",
     ]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for row in rows:
+
+    def cells(row):
         s = row["summary"]
-        cells = [
+        return [
             row["label"],
             *(ablation._rate(s, r) for r in TABLE_RATES),
             f"{1000 * s['tracking_rmse_mean']:.3f} / {1000 * s['tracking_rmse_p95']:.3f}",
@@ -107,8 +107,8 @@ def comparison_table(rows: list[dict], paired: dict[str, float] | None = None) -
             f"{100 * s.get('infeasible_fraction_mean', 0.0):.3f} %",
             f"{s['env_steps_per_s'] / 1e6:.2f}",
         ]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+
+    return ablation.markdown_table(head, [cells(row) for row in rows])
 
 
 def paired_tracking(out: str | Path, labels: list[str]) -> tuple[dict[str, float], int]:

@@ -1084,10 +1084,8 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
         else:
             history["skipped_steps"] += 1
             warnings.warn(f"tuning step {it}: non-finite loss or gradient; step skipped", RuntimeWarning, stacklevel=2)
-        if bar is not None:
-            bar.set_postfix_str(f"loss {float(loss):.4g}")
-            bar.update(1)
-        if it % config.validate_every == 0 or it == config.iterations:
+        _tick(bar, float(loss))
+        if _validates(config, it):
             loop.update(theta=theta, opt_state=opt_state)
             stop = validate(it, theta, float(loss), adjust=backtrack)
             theta, opt_state = loop["theta"], loop["opt_state"]
@@ -1096,7 +1094,23 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
     return False
 
 
-def _evaluate_population(config, problem, robot, base, template, xs, batch) -> np.ndarray:
+def _tick(bar, loss) -> None:
+    """One step on the progress bar (None: no bar), showing ``loss``."""
+    if bar is not None:
+        bar.set_postfix_str(f"loss {float(loss):.4g}")
+        bar.update(1)
+
+
+def _validates(config, it: int) -> bool:
+    """Whether step ``it`` of a run of ``config`` validates (every ``validate_every``, and the last)."""
+    return it % config.validate_every == 0 or it == config.iterations
+
+
+def _evaluate_population(config, problem, robot, base, template, xs, train, rng, state) -> np.ndarray:
+    """The losses of the candidates ``xs`` (flat parameters) on a fresh minibatch of ``train``,
+    their rollouts counted in ``state``; a non-finite loss counts as 1e12."""
+    batch = _minibatch(train, rng, config.batch_size)
+    state["rollouts"] += config.batch_size * len(xs)
     thetas = [unflatten_theta(x, template, config.parameters) for x in xs]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *thetas)
     losses = np.asarray(split_population_loss(problem, robot, base, stacked, batch, config.splits), np.float64)
@@ -1112,15 +1126,11 @@ def _cmaes_steps(config, problem, robot, base, theta, train, rng, state, history
         es = cma.CMAEvolutionStrategy(flatten_theta(theta, config.parameters), config.sigma0, options)
     for it in range(loop["it"] + 1, config.iterations + 1):
         xs = es.ask()
-        batch = _minibatch(train, rng, config.batch_size)
-        losses = _evaluate_population(config, problem, robot, base, theta, xs, batch)
-        state["rollouts"] += config.batch_size * len(xs)
+        losses = _evaluate_population(config, problem, robot, base, theta, xs, train, rng, state)
         es.tell(xs, losses.tolist())
         mean = unflatten_theta(np.asarray(es.mean), theta, config.parameters)
-        if bar is not None:
-            bar.set_postfix_str(f"loss {float(np.min(losses)):.4g}")
-            bar.update(1)
-        if it % config.validate_every == 0 or it == config.iterations:
+        _tick(bar, float(np.min(losses)))
+        if _validates(config, it):
             loop.update(es=es)
             if validate(it, mean, float(np.mean(losses))):
                 return True
@@ -1132,16 +1142,12 @@ def _random_steps(config, problem, robot, base, theta, train, rng, state, histor
     best_x, best_loss = loop.get("best_x", x0), loop.get("best_loss", math.inf)
     for it in range(loop["it"] + 1, config.iterations + 1):
         xs = [x0 + rng.uniform(-1, 1, x0.shape) * 3.0 * config.sigma0 for _ in range(config.popsize)]
-        batch = _minibatch(train, rng, config.batch_size)
-        losses = _evaluate_population(config, problem, robot, base, theta, xs, batch)
-        state["rollouts"] += config.batch_size * len(xs)
+        losses = _evaluate_population(config, problem, robot, base, theta, xs, train, rng, state)
         i = int(np.argmin(losses))
         if losses[i] < best_loss:  # best on its own minibatch; the validation decides what is kept
             best_x, best_loss = xs[i], float(losses[i])
-        if bar is not None:
-            bar.set_postfix_str(f"loss {best_loss:.4g}")
-            bar.update(1)
-        if it % config.validate_every == 0 or it == config.iterations:
+        _tick(bar, best_loss)
+        if _validates(config, it):
             loop.update(best_x=best_x, best_loss=best_loss)
             if validate(it, unflatten_theta(best_x, theta, config.parameters), float(np.mean(losses))):
                 return True
@@ -1171,16 +1177,12 @@ def _smoothed_steps(config, problem, robot, base, theta, train, rng, state, hist
     for it in range(loop["it"] + 1, config.iterations + 1):
         eps = rng.normal(size=(pairs, x.size))
         xs = [x + SMOOTHING * e for e in eps] + [x - SMOOTHING * e for e in eps]
-        batch = _minibatch(train, rng, config.batch_size)
-        losses = _evaluate_population(config, problem, robot, base, theta, xs, batch)
-        state["rollouts"] += config.batch_size * len(xs)
+        losses = _evaluate_population(config, problem, robot, base, theta, xs, train, rng, state)
         grad = smoothed_gradient(losses[:pairs], losses[pairs:], eps, SMOOTHING)
         updates, opt_state = optimizer.update(jnp.asarray(grad, jnp.float32), opt_state)
         x = x + np.asarray(updates, np.float64)
-        if bar is not None:
-            bar.set_postfix_str(f"loss {float(np.mean(losses)):.4g}")
-            bar.update(1)
-        if it % config.validate_every == 0 or it == config.iterations:
+        _tick(bar, float(np.mean(losses)))
+        if _validates(config, it):
             loop.update(x=x, opt_state=opt_state)
             if validate(it, unflatten_theta(x, theta, config.parameters), float(np.mean(losses))):
                 return True

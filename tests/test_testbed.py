@@ -137,3 +137,26 @@ def test_every_plant_follows_the_protocol_and_models_the_robot_it_is_given():
         jm.rollout(physical, jm.PaperController(), other, jm.Gains(), jm.paper_scenario())
     for controller in (jm.make_controller(name) for name in jm.CONTROLLERS):
         assert isinstance(controller, jm.Controller)
+
+
+def test_the_comparison_table_has_a_cell_per_column_and_each_rate_with_its_interval():
+    from jaxmobman.compare import TABLE_RATES, comparison_table
+
+    def summary(k):
+        s = {"speed_ratio_mean": 0.8, "tracking_rmse_mean": 1e-3 * k, "tracking_rmse_p95": 2e-3 * k}
+        s.update(max_accel_ratio_p95=0.9, min_clearance_min=0.05, infeasible_fraction_mean=0.0, env_steps_per_s=5e6)
+        for rate in TABLE_RATES:
+            s[f"{rate}_rate"], s[f"{rate}_ci95"] = 0.01 * k, [0.005 * k, 0.02 * k]
+        return s
+
+    rows = [{"label": name, "summary": summary(k)} for k, name in enumerate(("paper", "qp"), start=1)]
+    lines = comparison_table(rows, paired={"paper": 1e-3, "qp": 4e-3}).splitlines()
+    head = lines[0].strip("|").split("|")
+    assert len(lines) == 2 + len(rows) and lines[1] == "|" + "---|" * len(head)
+    for line, row in zip(lines[2:], rows, strict=True):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert len(cells) == len(head) and cells[0] == row["label"]
+        s = row["summary"]
+        rate = TABLE_RATES[0]
+        assert cells[1] == f"{s[f'{rate}_rate']:.4f} [{s[f'{rate}_ci95'][0]:.4f}, {s[f'{rate}_ci95'][1]:.4f}]"
+    assert "4.000" in lines[3]  # qp's paired tracking RMSE [mm]
