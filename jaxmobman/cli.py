@@ -178,6 +178,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="random obstacle layout (default uniform)",
     )
     sw.add_argument("--aggressiveness", type=float, default=0.5, help="operator aggressiveness in [0, 1]")
+    sw.add_argument(
+        "--obstacle-fill",
+        type=float,
+        default=0.8,
+        help="probability in [0, 1] that an obstacle slot holds an obstacle (default 0.8)",
+    )
+    sw.add_argument(
+        "--extent", type=float, default=4.0, help="outer radius [m] of a random field around the start (default 4)"
+    )
     sw.add_argument("--save-scenarios", default=None, help="also write the scenarios run to this .npz file")
     sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     sw.add_argument(
@@ -533,12 +542,23 @@ def _sweep(parser, args) -> int:
     from jaxmobman._util import format_rate
     from jaxmobman.scenario import GeneratorConfig
 
+    flags = {  # GeneratorConfig's fields the command line sets, by flag
+        "--horizon": "horizon",
+        "--obstacles": "n_obstacles",
+        "--layout": "layout",
+        "--aggressiveness": "aggressiveness",
+        "--obstacle-fill": "obstacle_fill",
+        "--extent": "extent",
+    }
     try:
         generator = GeneratorConfig(
-            horizon=args.horizon, n_obstacles=args.obstacles, layout=args.layout, aggressiveness=args.aggressiveness
+            **{field: getattr(args, flag[2:].replace("-", "_")) for flag, field in flags.items()}
         )
     except ValueError as exc:
-        parser.error(str(exc))
+        message = str(exc)
+        for flag, field in flags.items():
+            message = message.replace(f"GeneratorConfig.{field} =", f"{flag} =")
+        parser.error(message)
     gains = _load_gains(parser, args.gains)
     controller = _make_controller(parser, args)
     scenarios = None

@@ -121,7 +121,12 @@ def test_cli_sweep_replays_a_scenario_file_and_saves_scenarios(tmp_path):
     saved = tmp_path / "sc.npz"
     common = ["--chunk-size", "4", "--no-progress"]
     random_run = ["sweep", "--n", "6", "--horizon", "300", "--aggressiveness", "1", "--out", str(tmp_path / "a")]
+    random_run += ["--extent", "2.5", "--obstacle-fill", "0.5"]
     assert main([*random_run, *common, "--save-scenarios", str(saved)]) == 0
+    drawn = jm.load_scenarios(saved)
+    reach = np.linalg.norm(np.asarray(drawn.obstacles) - np.asarray(drawn.q0)[:, None, 2:4], axis=-1)
+    assert 1.0 <= reach.min() and reach.max() <= 2.5 * (1 + 1e-6)  # free radius 1 m, --extent 2.5 m (default 4)
+    assert 0 < np.asarray(drawn.obstacle_mask).mean() < 1  # --obstacle-fill 0.5 (default 0.8) of the 72 slots
     assert main(["sweep", "--scenarios", str(saved), "--out", str(tmp_path / "b"), *common]) == 0
     a = np.load(tmp_path / "a" / "metrics.npz")
     b = np.load(tmp_path / "b" / "metrics.npz")
@@ -137,6 +142,8 @@ def test_cli_sweep_replays_a_scenario_file_and_saves_scenarios(tmp_path):
         (["sweep", "--n", "4", "--out", "X", "--gains", "missing.json"], "gains file not found"),
         (["sweep", "--n", "4", "--out", "X", "--tier", "bullet"], "invalid choice: bullet"),
         (["sweep", "--n", "4", "--out", "X", "--aggressiveness", "2"], r"aggressiveness = 2\.0: expected in \[0, 1\]"),
+        (["sweep", "--n", "4", "--out", "X", "--obstacle-fill", "-0.1"], r"--obstacle-fill = -0\.1: expected in \["),
+        (["sweep", "--n", "4", "--out", "X", "--extent", "0.5"], r"--extent = 0\.5: expected > free_radius = 1\.0"),
     ],
 )
 def test_cli_bad_flags_get_clear_errors(tmp_path, capsys, monkeypatch, argv, match):
