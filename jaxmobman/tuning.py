@@ -1084,7 +1084,7 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
         else:
             history["skipped_steps"] += 1
             warnings.warn(f"tuning step {it}: non-finite loss or gradient; step skipped", RuntimeWarning, stacklevel=2)
-        _tick(bar, float(loss))
+        _tick(bar, loss)
         if _validates(config, it):
             loop.update(theta=theta, opt_state=opt_state)
             stop = validate(it, theta, float(loss), adjust=backtrack)
@@ -1129,7 +1129,7 @@ def _cmaes_steps(config, problem, robot, base, theta, train, rng, state, history
         losses = _evaluate_population(config, problem, robot, base, theta, xs, train, rng, state)
         es.tell(xs, losses.tolist())
         mean = unflatten_theta(np.asarray(es.mean), theta, config.parameters)
-        _tick(bar, float(np.min(losses)))
+        _tick(bar, np.min(losses))
         if _validates(config, it):
             loop.update(es=es)
             if validate(it, mean, float(np.mean(losses))):
@@ -1181,7 +1181,7 @@ def _smoothed_steps(config, problem, robot, base, theta, train, rng, state, hist
         grad = smoothed_gradient(losses[:pairs], losses[pairs:], eps, SMOOTHING)
         updates, opt_state = optimizer.update(jnp.asarray(grad, jnp.float32), opt_state)
         x = x + np.asarray(updates, np.float64)
-        _tick(bar, float(np.mean(losses)))
+        _tick(bar, np.mean(losses))
         if _validates(config, it):
             loop.update(x=x, opt_state=opt_state)
             if validate(it, unflatten_theta(x, theta, config.parameters), float(np.mean(losses))):

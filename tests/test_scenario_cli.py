@@ -121,12 +121,12 @@ def test_cli_sweep_replays_a_scenario_file_and_saves_scenarios(tmp_path):
     saved = tmp_path / "sc.npz"
     common = ["--chunk-size", "4", "--no-progress"]
     random_run = ["sweep", "--n", "6", "--horizon", "300", "--aggressiveness", "1", "--out", str(tmp_path / "a")]
-    random_run += ["--extent", "2.5", "--obstacle-fill", "0.5"]
+    random_run += ["--extent", "2.5", "--obstacle-fill", "0.25"]
     assert main([*random_run, *common, "--save-scenarios", str(saved)]) == 0
     drawn = jm.load_scenarios(saved)
     reach = np.linalg.norm(np.asarray(drawn.obstacles) - np.asarray(drawn.q0)[:, None, 2:4], axis=-1)
     assert 1.0 <= reach.min() and reach.max() <= 2.5 * (1 + 1e-6)  # free radius 1 m, --extent 2.5 m (default 4)
-    assert 0 < np.asarray(drawn.obstacle_mask).mean() < 1  # --obstacle-fill 0.5 (default 0.8) of the 72 slots
+    assert 0 < np.asarray(drawn.obstacle_mask).mean() < 0.5  # --obstacle-fill 0.25 of the 72 slots (default 0.8)
     assert main(["sweep", "--scenarios", str(saved), "--out", str(tmp_path / "b"), *common]) == 0
     a = np.load(tmp_path / "a" / "metrics.npz")
     b = np.load(tmp_path / "b" / "metrics.npz")

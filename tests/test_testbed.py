@@ -150,13 +150,14 @@ def test_the_comparison_table_has_a_cell_per_column_and_each_rate_with_its_inter
         return s
 
     rows = [{"label": name, "summary": summary(k)} for k, name in enumerate(("paper", "qp"), start=1)]
-    lines = comparison_table(rows, paired={"paper": 1e-3, "qp": 4e-3}).splitlines()
-    head = lines[0].strip("|").split("|")
+    paired = {"paper": 1e-3, "qp": 7e-3}
+    lines = comparison_table(rows, paired=paired).splitlines()
+    head = [c.strip() for c in lines[0].strip("|").split("|")]
     assert len(lines) == 2 + len(rows) and lines[1] == "|" + "---|" * len(head)
     for line, row in zip(lines[2:], rows, strict=True):
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert len(cells) == len(head) and cells[0] == row["label"]
         s = row["summary"]
-        rate = TABLE_RATES[0]
-        assert cells[1] == f"{s[f'{rate}_rate']:.4f} [{s[f'{rate}_ci95'][0]:.4f}, {s[f'{rate}_ci95'][1]:.4f}]"
-    assert "4.000" in lines[3]  # qp's paired tracking RMSE [mm]
+        for i, rate in enumerate(TABLE_RATES, start=1):
+            assert cells[i] == f"{s[f'{rate}_rate']:.4f} [{s[f'{rate}_ci95'][0]:.4f}, {s[f'{rate}_ci95'][1]:.4f}]"
+        assert cells[head.index("tracking RMSE, all succeed [mm]")] == f"{1000 * paired[row['label']]:.3f}"

@@ -125,32 +125,47 @@ def test_precision_gap_separates_scenarios_on_another_trajectory():
     assert "1 of 4 scenarios on another trajectory" in text and "max 2" in text
 
 
-def test_experiment_refuses_bad_flags():
-    script = [sys.executable, str(ROOT / "experiments" / "tune_compare.py")]
-    bad = subprocess.run([*script, "--seeds", "a,b"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--seeds" in bad.stderr and "integers" in bad.stderr
-    bad = subprocess.run([*script, "--sets", "W,gain_of_nothing"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "fields of Gains" in bad.stderr
-    gradients = [sys.executable, str(ROOT / "experiments" / "scenario_gradients.py")]
-    bad = subprocess.run([*gradients, "--quantiles", "0.5,2"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--quantiles = '0.5,2': expected comma-separated numbers in (0, 1]" in bad.stderr
-    bad = subprocess.run([*gradients, "--n", "8", "--batch-size", "16"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--batch-size = 16: expected <= --n = 8" in bad.stderr
-    bad = subprocess.run([*script, "--clip-scenarios", "2"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--clip-scenarios = 2.0: expected 0 (off) or a quantile in (0, 1]" in bad.stderr
-    bad = subprocess.run([*script, "--seeds", "0,1,0"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--seeds = (0, 1, 0): expected distinct integers >= 0" in bad.stderr
-    bad = subprocess.run([*script, "--iterations", "0"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--iterations = (0,): expected distinct integers >= 1" in bad.stderr
-    bad = subprocess.run([*script, "--sets", ";"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "expected at least one parameter set" in bad.stderr
-    script = [sys.executable, str(ROOT / "experiments" / "tune_controllers.py")]
-    bad = subprocess.run([*script, "--mujoco-iterations", "-1"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--mujoco-iterations = -1" in bad.stderr
-    bad = subprocess.run([*script, "--mujoco-parameters", "W,nothing"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--mujoco-parameters" in bad.stderr
-    bad = subprocess.run([*script, "--mujoco-w-saturation", "nan"], capture_output=True, text=True, cwd=ROOT)
-    assert bad.returncode == 2 and "--mujoco-w-saturation = nan: expected a finite number >= 0" in bad.stderr
+def _refusal(script: str, *flags: str) -> str:
+    """The error ``experiments/<script>`` prints for ``flags``, after checking it exits with 2."""
+    bad = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / script), *flags], capture_output=True, text=True, cwd=ROOT
+    )
+    assert bad.returncode == 2, (flags, bad.returncode, bad.stderr[-2000:])
+    return bad.stderr
+
+
+@pytest.mark.parametrize(
+    "script, flags, expected",
+    [
+        ("tune_compare.py", ("--seeds", "a,b"), ("--seeds", "integers")),
+        ("tune_compare.py", ("--sets", "W,gain_of_nothing"), ("fields of Gains",)),
+        (
+            "tune_compare.py",
+            ("--clip-scenarios", "2"),
+            ("--clip-scenarios = 2.0: expected 0 (off) or a quantile in (0, 1]",),
+        ),
+        ("tune_compare.py", ("--seeds", "0,1,0"), ("--seeds = (0, 1, 0): expected distinct integers >= 0",)),
+        ("tune_compare.py", ("--iterations", "0"), ("--iterations = (0,): expected distinct integers >= 1",)),
+        ("tune_compare.py", ("--sets", ";"), ("expected at least one parameter set",)),
+        (
+            "scenario_gradients.py",
+            ("--quantiles", "0.5,2"),
+            ("--quantiles = '0.5,2': expected comma-separated numbers in (0, 1]",),
+        ),
+        ("scenario_gradients.py", ("--n", "8", "--batch-size", "16"), ("--batch-size = 16: expected <= --n = 8",)),
+        ("tune_controllers.py", ("--mujoco-iterations", "-1"), ("--mujoco-iterations = -1",)),
+        ("tune_controllers.py", ("--mujoco-parameters", "W,nothing"), ("--mujoco-parameters",)),
+        (
+            "tune_controllers.py",
+            ("--mujoco-w-saturation", "nan"),
+            ("--mujoco-w-saturation = nan: expected a finite number >= 0",),
+        ),
+    ],
+)
+def test_experiment_refuses_bad_flags(script, flags, expected):
+    error = _refusal(script, *flags)
+    for text in expected:
+        assert text in error
 
 
 def test_a_study_refuses_seeds_or_budgets_its_intervals_would_count_twice():
