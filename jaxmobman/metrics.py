@@ -68,7 +68,8 @@ BLOCK_STEPS = 32
 
 class _Partial(NamedTuple):
     """The reductions of a run of consecutive steps from which :func:`_finish` makes the metrics:
-    extremes, step counts and pairwise sums (``ordered_sum``)."""
+    extremes, step counts and pairwise sums (``ordered_sum``). Each field combines over steps as
+    its group says: :data:`_LOWEST`, :data:`_HIGHEST`, :data:`_COUNTED` or :data:`_SUMMED`."""
 
     min_clearance: jax.Array
     max_excess: jax.Array  # [rad] largest excursion beyond a joint limit (0 if none)
@@ -89,39 +90,68 @@ class _Partial(NamedTuple):
     alpha: jax.Array
 
 
+#: How the fields of :class:`_Partial` combine over steps: the lowest value, the highest, a count
+#: of steps (exact in any order), a pairwise sum (its order fixed by ``ordered_sum``).
+_LOWEST = ("min_clearance",)
+_HIGHEST = ("max_excess", "max_u_ratio", "max_u_ratio_raw", "max_accel", "max_applied", "tracking_max")
+_COUNTED = ("guard", "accel_guard", "accel_violation", "saturated", "infeasible", "active")
+_SUMMED = ("err2", "raw_speed", "filt_speed", "alpha")
+assert set(_LOWEST + _HIGHEST + _COUNTED + _SUMMED) == set(_Partial._fields)
+
+
+def _step_terms(robot: Robot, row: Trajectory, u_prev: jax.Array, applied_prev: jax.Array, dt: float) -> _Partial:
+    """One step's terms (``row``: one row of a :class:`Trajectory`; ``u_prev`` (4,) the command
+    the step before sent and ``applied_prev`` (4,) what it realised, zeros before the first step:
+    from rest): the extremes' values, a count's 0 or 1, a sum's term."""
+    dtype = row.clearance.dtype
+
+    def counted(mask):
+        return mask.astype(dtype)
+
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]  # (2,)
+    qb = row.q[0:2]
+    accel = jnp.abs(row.u_cmd - u_prev) / dt / robot.u_dot_max
+    applied = jnp.abs(row.u_applied - applied_prev) / dt / robot.u_dot_max
+    err = jnp.linalg.norm(row.xi_ref - row.xi)
+    return _Partial(
+        min_clearance=row.clearance,
+        max_excess=jnp.max(jnp.maximum(jnp.maximum(lo - qb, qb - hi), 0.0)),
+        max_u_ratio=jnp.max(jnp.abs(row.u_cmd) / robot.u_max),
+        max_u_ratio_raw=row.u_ratio_raw,
+        max_accel=jnp.max(accel),
+        max_applied=jnp.max(applied),
+        tracking_max=err,
+        guard=counted(row.u_ratio_raw > 1.0 + LIMIT_SLACK),
+        accel_guard=counted(row.accel_ratio_raw > 1.0 + LIMIT_SLACK),
+        accel_violation=counted(jnp.max(accel) > 1.0 + LIMIT_SLACK),
+        saturated=counted(row.saturated),
+        infeasible=counted(row.infeasible),
+        active=jax.nn.one_hot(row.active, row.indicators.shape[-1], dtype=dtype),
+        err2=err**2,
+        raw_speed=jnp.linalg.norm(row.xi_dot_raw),
+        filt_speed=jnp.linalg.norm(row.xi_dot_f),
+        alpha=row.alpha,
+    )
+
+
+def _reduce(terms: _Partial) -> _Partial:
+    """The reductions of consecutive steps' terms (stacked along a leading axis, in order)."""
+    ops = {
+        **dict.fromkeys(_LOWEST, lambda x: jnp.min(x, axis=0)),
+        **dict.fromkeys(_HIGHEST, lambda x: jnp.max(x, axis=0)),
+        **dict.fromkeys(_COUNTED, lambda x: jnp.sum(x, axis=0)),
+        **dict.fromkeys(_SUMMED, ordered_sum),
+    }
+    return _Partial(**{name: ops[name](getattr(terms, name)) for name in _Partial._fields})
+
+
 def _partial(robot: Robot, traj: Trajectory, u_prev: jax.Array, applied_prev: jax.Array, dt: float) -> _Partial:
     """The reductions of the rows ``traj`` (T', ...) of a run, whose step before them sent
     ``u_prev`` (4,) and realised ``applied_prev`` (zeros before the first step: from rest)."""
-    dtype = traj.clearance.dtype
-
-    def count(mask):
-        return jnp.sum(mask.astype(dtype), axis=0)
-
-    lo, hi = robot.joint_limits[None, :, 0], robot.joint_limits[None, :, 1]  # (1, 2)
-    qb = traj.q[:, 0:2]
-    accel = jnp.abs(jnp.diff(traj.u_cmd, axis=0, prepend=u_prev[None])) / dt / robot.u_dot_max[None]
-    applied = jnp.abs(jnp.diff(traj.u_applied, axis=0, prepend=applied_prev[None])) / dt / robot.u_dot_max[None]
-    err = jnp.linalg.norm(traj.xi_ref - traj.xi, axis=-1)
-    n_constraints = traj.indicators.shape[-1]
-    return _Partial(
-        min_clearance=jnp.min(traj.clearance),
-        max_excess=jnp.max(jnp.maximum(jnp.maximum(lo - qb, qb - hi), 0.0)),
-        max_u_ratio=jnp.max(jnp.abs(traj.u_cmd) / robot.u_max[None]),
-        max_u_ratio_raw=jnp.max(traj.u_ratio_raw),
-        max_accel=jnp.max(accel),
-        max_applied=jnp.max(applied),
-        tracking_max=jnp.max(err),
-        guard=count(traj.u_ratio_raw > 1.0 + LIMIT_SLACK),
-        accel_guard=count(traj.accel_ratio_raw > 1.0 + LIMIT_SLACK),
-        accel_violation=count(jnp.max(accel, axis=-1) > 1.0 + LIMIT_SLACK),
-        saturated=count(traj.saturated),
-        infeasible=count(traj.infeasible),
-        active=count(jax.nn.one_hot(traj.active, n_constraints, dtype=dtype)),
-        err2=ordered_sum(err**2),
-        raw_speed=ordered_sum(jnp.linalg.norm(traj.xi_dot_raw, axis=-1)),
-        filt_speed=ordered_sum(jnp.linalg.norm(traj.xi_dot_f, axis=-1)),
-        alpha=ordered_sum(traj.alpha),
-    )
+    u_before = jnp.concatenate([u_prev[None], traj.u_cmd[:-1]])
+    applied_before = jnp.concatenate([applied_prev[None], traj.u_applied[:-1]])
+    terms = jax.vmap(_step_terms, in_axes=(None, 0, 0, 0, None))(robot, traj, u_before, applied_before, dt)
+    return _reduce(terms)
 
 
 def _finish(parts: _Partial, steps: int) -> Metrics:
@@ -176,32 +206,33 @@ def scenario_metrics(robot: Robot, traj: Trajectory, dt: float) -> Metrics:
 
 
 def rollout_metrics(plant, controller, robot: Robot, gains, scenario) -> Metrics:
-    """The metrics of ``scenario``'s closed-loop run without keeping its trajectory: bit for bit
+    """The metrics of ``scenario``'s closed-loop run without keeping its trajectory: those of
     ``scenario_metrics(robot, rollout(plant, controller, robot, gains, scenario), dt)``.
 
-    The run is scanned in blocks of :data:`BLOCK_STEPS` steps (and a shorter last one); each
-    block's rows are reduced to a :class:`_Partial` as soon as they exist, so a batch holds a
-    block of rows, not a run (a sweep's chunk held 180 MB of rows per device at T = 2000, and
-    the operating system mapped them afresh for every chunk). Extremes and step counts combine
-    exactly; the pairwise sums of blocks of a power-of-two length combine into the pairwise sum
-    of the whole run (``ordered_sum``'s tree pairs aligned blocks first). So from the same rows
-    the metrics are the same bits (``tests/test_closed_loop.py``). XLA may round a row's
-    arithmetic differently in another program, by a last bit: the demo's sweep gave every metric
-    bitwise as the stored trajectories did, but ``tracking_rmse``, by at most 7e-9 m in 239 of
-    4096 scenarios.
+    Each step emits its terms (:func:`_step_terms`, 16 numbers and the active constraint's
+    one-hot) instead of its row of the trajectory, and the run is scanned in blocks of
+    :data:`BLOCK_STEPS` steps (and a shorter last one) whose terms are reduced (:func:`_reduce`)
+    as soon as the block ends. So a batch holds a block of terms, not a run (a sweep's chunk held
+    180 MB of rows per device at T = 2000, and the operating system mapped them afresh for every
+    chunk). Extremes and step counts combine exactly; the pairwise sums of blocks of a
+    power-of-two length combine into the pairwise sum of the whole run (``ordered_sum``'s tree
+    pairs aligned blocks first). So from the same rows the metrics are the same bits
+    (``tests/test_closed_loop.py``). XLA may round a row's arithmetic differently in another
+    program, by a last bit: the norms of the tracking error and of the set-points' speeds
+    (``tracking_rmse``, ``tracking_max`` and ``speed_ratio`` then differ by about 1e-7 relative).
     """
     carry = init_carry(plant, controller, robot, gains, scenario.q0, scenario.obstacles.shape[0])
 
-    def step(carry, xi_dot_cmd):
-        return closed_loop_step(
+    def step(state, xi_dot_cmd):
+        carry, u_prev, applied_prev = state
+        carry, row = closed_loop_step(
             plant, controller, robot, gains, scenario.obstacles, scenario.obstacle_mask, scenario.dt, carry, xi_dot_cmd
         )
+        return (carry, row.u_cmd, row.u_applied), _step_terms(robot, row, u_prev, applied_prev, scenario.dt)
 
     def block(state, joystick):
-        carry, u_prev, applied_prev = state
-        carry, rows = jax.lax.scan(step, carry, joystick)
-        part = _partial(robot, rows, u_prev, applied_prev, scenario.dt)
-        return (carry, rows.u_cmd[-1], rows.u_applied[-1]), part
+        state, terms = jax.lax.scan(step, state, joystick)
+        return state, _reduce(terms)
 
     steps = scenario.horizon
     full = steps // BLOCK_STEPS
