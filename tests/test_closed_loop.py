@@ -173,13 +173,13 @@ def test_streamed_metrics_are_those_of_the_rollout():
     """rollout_metrics (no trajectory kept) against scenario_metrics of the stored rollout, over
     three blocks and a shorter last one: the same flags; the float metrics the same up to the last
     bits XLA may round differently in two programs (a last-bit change of a command, ~6e-8, is
-    ~6e-6 of an acceleration ratio once differenced over dt = 0.01 s)."""
+    ~6e-6 of an acceleration ratio once differenced over dt = 0.01 s). And every streamed metric
+    against its definition on the raw trajectory, in float64 NumPy (from rest before the first step)."""
     robot, gains = jm.Robot(), jm.Gains()
     batch = jm.random_scenarios(jax.random.key(3), 8, jm.GeneratorConfig(horizon=100, aggressiveness=1.0))
     streamed = jax.jit(jax.vmap(lambda sc: rollout_metrics(PLANT, CTRL, robot, gains, sc)))(batch)
-    stored = jax.jit(jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt)))(
-        jm.batch_rollout(PLANT, CTRL, robot, gains, batch)
-    )
+    trajectories = jm.batch_rollout(PLANT, CTRL, robot, gains, batch)
+    stored = jax.jit(jax.vmap(lambda t: scenario_metrics(robot, t, batch.dt)))(trajectories)
     for name, a, b in zip(stored._fields, stored, streamed):
         a, b = np.asarray(a), np.asarray(b)
         if a.dtype == bool:
@@ -187,3 +187,45 @@ def test_streamed_metrics_are_those_of_the_rollout():
         else:
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=name)
     assert not np.all(np.asarray(stored.alpha_mean) == 1.0)  # a run that did not stand still
+    # Every streamed metric against the raw trajectory, in float64 NumPy.
+    t = {k: np.asarray(v, np.float64) for k, v in trajectories._asdict().items()}
+    m = {k: np.asarray(v, np.float64) for k, v in streamed._asdict().items()}
+    u_max, u_dot_max = np.asarray(robot.u_max, np.float64), np.asarray(robot.u_dot_max, np.float64)
+    limits = np.asarray(robot.joint_limits, np.float64)
+    from_rest = lambda u: np.diff(u, axis=1, prepend=0.0 * u[:, :1]) / batch.dt / u_dot_max  # noqa: E731
+    accel, applied = np.abs(from_rest(t["u_cmd"])), np.abs(from_rest(t["u_applied"]))
+    err = np.linalg.norm(t["xi_ref"] - t["xi"], axis=-1)
+    excess = np.maximum(np.maximum(limits[:, 0] - t["q"][..., :2], t["q"][..., :2] - limits[:, 1]), 0.0)
+    raw, filt = np.linalg.norm(t["xi_dot_raw"], axis=-1).sum(1), np.linalg.norm(t["xi_dot_f"], axis=-1).sum(1)
+    expected = {
+        "min_clearance": t["clearance"].min(1),
+        "max_joint_excess": excess.max((1, 2)),
+        "max_abs_u_ratio": (np.abs(t["u_cmd"]) / u_max).max((1, 2)),
+        "max_u_ratio_raw": t["u_ratio_raw"].max(1),
+        "guard_fraction": (t["u_ratio_raw"] > 1 + 1e-5).mean(1),
+        "accel_guard_fraction": (t["accel_ratio_raw"] > 1 + 1e-5).mean(1),
+        "max_accel_ratio": accel.max((1, 2)),
+        "accel_violation_fraction": (accel.max(-1) > 1 + 1e-5).mean(1),
+        "max_applied_accel_ratio": applied.max((1, 2)),
+        "torque_saturation_fraction": t["saturated"].mean(1),
+        "infeasible_fraction": t["infeasible"].mean(1),
+        "tracking_rmse": np.sqrt((err**2).mean(1)),
+        "tracking_max": err.max(1),
+        "alpha_mean": t["alpha"].mean(1),
+        "speed_ratio": np.where(raw > 0, filt / np.where(raw > 0, raw, 1.0), 1.0),
+        "active_fraction": (t["active"][..., None] == np.arange(m["active_fraction"].shape[-1])).mean(1),
+    }
+    for name, value in expected.items():
+        np.testing.assert_allclose(m[name], value, rtol=1e-5, atol=1e-6, err_msg=name)
+    assert np.all(
+        m["success"]
+        == ~(
+            (m["min_clearance"] <= 0)
+            | (m["max_joint_excess"] > 0)
+            | (m["max_abs_u_ratio"] > 1 + 1e-5)
+            | (m["tracking_max"] >= 0.05)
+        )
+    )
+    assert np.any(expected["accel_violation_fraction"] > 0) or np.any(
+        expected["max_accel_ratio"] > 0.5
+    )  # not all at rest
