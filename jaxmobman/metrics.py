@@ -68,8 +68,8 @@ BLOCK_STEPS = 32
 
 class _Partial(NamedTuple):
     """The reductions of a run of consecutive steps from which :func:`_finish` makes the metrics:
-    extremes, step counts and pairwise sums (``ordered_sum``). Each field combines over steps as
-    its group says: :data:`_LOWEST`, :data:`_HIGHEST`, :data:`_COUNTED` or :data:`_SUMMED`."""
+    extremes, step counts and pairwise sums (``ordered_sum``). Each field combines over steps by
+    its reduction in :data:`_REDUCTIONS`."""
 
     min_clearance: jax.Array
     max_excess: jax.Array  # [rad] largest excursion beyond a joint limit (0 if none)
@@ -90,13 +90,20 @@ class _Partial(NamedTuple):
     alpha: jax.Array
 
 
-#: How the fields of :class:`_Partial` combine over steps: the lowest value, the highest, a count
-#: of steps (exact in any order), a pairwise sum (its order fixed by ``ordered_sum``).
-_LOWEST = ("min_clearance",)
-_HIGHEST = ("max_excess", "max_u_ratio", "max_u_ratio_raw", "max_accel", "max_applied", "tracking_max")
-_COUNTED = ("guard", "accel_guard", "accel_violation", "saturated", "infeasible", "active")
-_SUMMED = ("err2", "raw_speed", "filt_speed", "alpha")
-assert set(_LOWEST + _HIGHEST + _COUNTED + _SUMMED) == set(_Partial._fields)
+#: How each field of :class:`_Partial` combines over steps (a leading axis, in order): the lowest
+#: value, the highest, a count of steps (exact in any order), a pairwise sum (``ordered_sum``).
+_REDUCTIONS = {
+    **dict.fromkeys(("min_clearance",), lambda x: jnp.min(x, axis=0)),
+    **dict.fromkeys(
+        ("max_excess", "max_u_ratio", "max_u_ratio_raw", "max_accel", "max_applied", "tracking_max"),
+        lambda x: jnp.max(x, axis=0),
+    ),
+    **dict.fromkeys(
+        ("guard", "accel_guard", "accel_violation", "saturated", "infeasible", "active"), lambda x: jnp.sum(x, axis=0)
+    ),
+    **dict.fromkeys(("err2", "raw_speed", "filt_speed", "alpha"), ordered_sum),
+}
+assert set(_REDUCTIONS) == set(_Partial._fields)
 
 
 def _step_terms(robot: Robot, row: Trajectory, u_prev: jax.Array, applied_prev: jax.Array, dt: float) -> _Partial:
@@ -136,13 +143,7 @@ def _step_terms(robot: Robot, row: Trajectory, u_prev: jax.Array, applied_prev: 
 
 def _reduce(terms: _Partial) -> _Partial:
     """The reductions of consecutive steps' terms (stacked along a leading axis, in order)."""
-    ops = {
-        **dict.fromkeys(_LOWEST, lambda x: jnp.min(x, axis=0)),
-        **dict.fromkeys(_HIGHEST, lambda x: jnp.max(x, axis=0)),
-        **dict.fromkeys(_COUNTED, lambda x: jnp.sum(x, axis=0)),
-        **dict.fromkeys(_SUMMED, ordered_sum),
-    }
-    return _Partial(**{name: ops[name](getattr(terms, name)) for name in _Partial._fields})
+    return _Partial(**{name: _REDUCTIONS[name](getattr(terms, name)) for name in _Partial._fields})
 
 
 def _partial(robot: Robot, traj: Trajectory, u_prev: jax.Array, applied_prev: jax.Array, dt: float) -> _Partial:

@@ -217,15 +217,23 @@ def test_streamed_metrics_are_those_of_the_rollout():
     }
     for name, value in expected.items():
         np.testing.assert_allclose(m[name], value, rtol=1e-5, atol=1e-6, err_msg=name)
-    assert np.all(
-        m["success"]
-        == ~(
-            (m["min_clearance"] <= 0)
-            | (m["max_joint_excess"] > 0)
-            | (m["max_abs_u_ratio"] > 1 + 1e-5)
-            | (m["tracking_max"] >= 0.05)
-        )
+    # The flags, from the raw trajectory too (success: no collision, no joint out of its limits, no
+    # command above its rated speed, the tracking error below 5 cm at every step).
+    flags = {
+        "collision": t["clearance"].min(1) <= 0,
+        "joint_limit_violation": excess.max((1, 2)) > 0,
+        "actuator_limit_violation": (np.abs(t["u_cmd"]) / u_max).max((1, 2)) > 1 + 1e-5,
+        "accel_violation": accel.max((1, 2)) > 1 + 1e-5,
+        "tracking_failure": err.max(1) >= 0.05,
+    }
+    flags["success"] = ~(
+        flags["collision"]
+        | flags["joint_limit_violation"]
+        | flags["actuator_limit_violation"]
+        | flags["tracking_failure"]
     )
+    for name, value in flags.items():
+        np.testing.assert_array_equal(m[name].astype(bool), value, err_msg=name)
     assert np.any(expected["accel_violation_fraction"] > 0) or np.any(
         expected["max_accel_ratio"] > 0.5
     )  # not all at rest
