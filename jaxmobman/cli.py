@@ -279,6 +279,15 @@ def build_parser() -> argparse.ArgumentParser:
         "averaging (0, the default: the gradient of the mean loss)",
     )
     tn.add_argument(
+        "--switch-correction",
+        type=float,
+        default=0.0,
+        metavar="Q",
+        help="grad: add a randomised-smoothing estimate of what the gradient misses at the arbitration's "
+        "switches, each scenario's missed slope clipped at the Q-quantile of the minibatch's (1: unclipped); two "
+        "more forward rollouts of each scenario a step (0, the default: off)",
+    )
+    tn.add_argument(
         "--tier",
         default="kinematic",
         choices=TIERS,
@@ -440,6 +449,7 @@ def _tune(parser, args) -> int:
             patience=args.patience,
             backtrack=args.backtrack,
             clip_scenarios=args.clip_scenarios,
+            switch_correction=args.switch_correction,
         )
     except ValueError as exc:
         parser.error(str(exc).replace("TuneConfig.", "--").replace("_", "-"))

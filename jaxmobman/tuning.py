@@ -587,6 +587,83 @@ def split_population_loss(problem, robot, base, thetas: dict, scenarios: Scenari
     return np.concatenate([np.asarray(r) for r in results])
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def paired_losses(problem: Problem, robot: Robot, base: Gains, thetas: dict, scenarios: Scenario) -> jax.Array:
+    """Losses (2N,) of each of the N scenarios under two parameter sets of its own: scenario
+    ``i`` under ``thetas[i]`` and under ``thetas[N + i]`` (every leaf with a leading axis of 2N)."""
+    fwd = dataclasses.replace(problem, checkpoint=False)
+    twice = jax.tree.map(lambda x: jnp.concatenate([x, x]), scenarios)
+    return scenario_losses(fwd, robot, base, thetas, twice, per_scenario=True)
+
+
+def split_paired_losses(problem, robot, base, thetas: dict, scenarios: Scenario, parts: int) -> np.ndarray:
+    """:func:`paired_losses`, the scenarios cut into ``parts`` slices over the local devices as
+    :func:`split_loss_and_grad` cuts them (each scenario's losses do not depend on the cut)."""
+    n = scenarios.batch_size
+    plus = _split(jax.tree.map(lambda x: x[:n], thetas), parts)
+    minus = _split(jax.tree.map(lambda x: x[n:], thetas), parts)
+    devices = problem.chunking()[1] or jax.local_devices()
+    pieces = []
+    for i, (sc, p, m) in enumerate(zip(_split(scenarios, parts), plus, minus)):
+        both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), p, m)
+        pieces.append(jax.device_put((robot, base, both, sc), devices[i % len(devices)]))
+    program = _kept("paired", paired_losses, problem, pieces[0], jax.tree.structure(0))
+    out = [np.asarray(program(*args)) for args in pieces]
+    half = n // parts
+    return np.concatenate([o[:half] for o in out] + [o[half:] for o in out])
+
+
+def switch_correction(
+    plus: np.ndarray, minus: np.ndarray, eps: np.ndarray, slopes: np.ndarray, sigma: float, quantile: float = 1.0
+) -> np.ndarray:
+    r"""What the exact-switch gradient misses, estimated by randomised smoothing with that
+    gradient as a control variate (``TuneConfig.switch_correction``):
+
+    .. math:: c = \frac{1}{N}\sum_{i=1}^{N} \Big(\frac{L_i(\theta + \sigma\epsilon_i)
+              - L_i(\theta - \sigma\epsilon_i)}{2\sigma} - \epsilon_i^T g_i\Big)\,\epsilon_i,
+              \qquad \epsilon_i \sim N(0, I),
+
+    ``plus``, ``minus`` (N,) the scenarios' losses at :math:`\theta \pm \sigma\epsilon_i`, ``eps``
+    (N, n) their directions, ``slopes`` (N, n) their gradients :math:`g_i` at :math:`\theta` with
+    the switches held fixed. The smoothed difference sees a switch that moves between the two
+    points and the gradient does not; where nothing switches the two agree to
+    :math:`O(\sigma^2)` and the scenario adds almost nothing, so the estimate's variance comes from
+    the switches alone. :math:`\bar g + c` is an unbiased estimate of the gradient of
+    :math:`E_\epsilon L(\theta + \sigma\epsilon)` when :math:`\bar g` is that of
+    :math:`L(\theta)` (which it approximates for small :math:`\sigma`). Float64, on the host."""
+    eps = np.asarray(eps, np.float64)
+    slopes = np.asarray(slopes, np.float64)
+    difference = (np.asarray(plus, np.float64) - np.asarray(minus, np.float64)) / (2 * sigma)
+    missed = difference - np.sum(eps * slopes, axis=1)
+    if quantile < 1:
+        limit = np.quantile(np.abs(missed), quantile)
+        missed = np.clip(missed, -limit, limit)
+    return np.mean(missed[:, None] * eps, axis=0)
+
+
+def corrected_loss_and_grad(
+    config, problem: Problem, robot: Robot, base: Gains, theta: dict, scenarios: Scenario, rng: np.random.Generator
+) -> tuple[jax.Array, dict]:
+    """The minibatch's loss and its gradient (the mean of its scenarios' gradients, clipped if
+    ``config.clip_scenarios``) plus :func:`switch_correction`, each scenario along a direction of
+    its own drawn from ``rng``; the gradient in ``theta``'s dtype."""
+    losses, grads = split_scenario_grads(problem, robot, base, theta, scenarios, config.splits)
+    n, names = scenarios.batch_size, config.parameters
+    if config.clip_scenarios:
+        grad, _ = clipped_mean(grads, config.clip_scenarios)
+    else:
+        grad = {k: np.mean(np.asarray(v, np.float64), axis=0) for k, v in grads.items()}
+    slopes = np.concatenate([np.asarray(grads[k], np.float64).reshape(n, -1) for k in names], axis=1)
+    x = flatten_theta(theta, names)
+    eps = rng.normal(size=(n, x.size))
+    points = [unflatten_theta(x + sign * SMOOTHING * e, theta, names) for sign in (1.0, -1.0) for e in eps]
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *points)
+    paired = split_paired_losses(problem, robot, base, stacked, scenarios, config.splits)
+    correction = switch_correction(paired[:n], paired[n:], eps, slopes, SMOOTHING, config.switch_correction)
+    total = flatten_theta(grad, names) + correction
+    return jnp.asarray(np.mean(losses.astype(np.float64)), losses.dtype), unflatten_theta(total, theta, names)
+
+
 @functools.lru_cache(maxsize=16)
 def _validation_fn(problem: Problem, dt: float) -> Callable:
     """``(scenario, robot, gains) -> (Metrics, loss)`` with the exact controller; one per problem."""
@@ -649,6 +726,13 @@ class TuneConfig:
       clip_scenarios: (grad) 0: the gradient of the minibatch's mean loss; q in (0, 1]: the mean
         of its scenarios' gradients, each clipped at the q-quantile of their norms
         (:func:`clipped_mean`; measured in the README's tuning study).
+      switch_correction: (grad) 0: off; q in (0, 1]: add to the exact-switch gradient a
+        randomised-smoothing estimate of what it misses at the arbitration's switches
+        (:func:`switch_correction`): each scenario of the minibatch is also rolled out at
+        ``theta +- SMOOTHING eps_i`` along a direction of its own, its own gradient the control
+        variate, and what the gradient missed clipped at the q-quantile of the minibatch's (1: not
+        clipped). Two more forward rollouts per scenario, counted in the run's rollouts (measured
+        in the README's tuning study: no better than the plain gradient).
     """
 
     method: str = "grad"
@@ -668,6 +752,7 @@ class TuneConfig:
     splits: int = 2
     backtrack: bool = False
     clip_scenarios: float = 0.0
+    switch_correction: float = 0.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -686,17 +771,15 @@ class TuneConfig:
             raise ValueError(f"TuneConfig.patience = {self.patience!r}: expected an integer >= 0")
         if not isinstance(self.backtrack, bool):
             raise ValueError(f"TuneConfig.backtrack = {self.backtrack!r}: expected True or False")
-        if isinstance(self.clip_scenarios, bool) or not (
-            isinstance(self.clip_scenarios, int | float) and 0 <= self.clip_scenarios <= 1
-        ):
-            raise ValueError(
-                f"TuneConfig.clip_scenarios = {self.clip_scenarios!r}: expected 0 (off) or a quantile in (0, 1]"
-            )
-        if self.clip_scenarios and self.method != "grad":
-            raise ValueError(
-                f"TuneConfig.clip_scenarios = {self.clip_scenarios!r} with method {self.method!r}: it clips the "
-                "scenarios' gradients of method 'grad'"
-            )
+        for name in ("clip_scenarios", "switch_correction"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int | float) and 0 <= value <= 1):
+                raise ValueError(f"TuneConfig.{name} = {value!r}: expected 0 (off) or a quantile in (0, 1]")
+            if value and self.method != "grad":
+                raise ValueError(
+                    f"TuneConfig.{name} = {value!r} with method {self.method!r}: it acts on the gradient of "
+                    "method 'grad'"
+                )
         for name in ("learning_rate", "clip_norm", "sigma0"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -1076,8 +1159,12 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
 
     for it in range(loop["it"] + 1, config.iterations + 1):
         batch = _minibatch(train, rng, config.batch_size)
-        loss, grad = split_loss_and_grad(problem, robot, base, theta, batch, config.splits, config.clip_scenarios)
-        state["rollouts"] += config.batch_size
+        if config.switch_correction:  # two more forward rollouts of every scenario (3 in all)
+            loss, grad = corrected_loss_and_grad(config, problem, robot, base, theta, batch, rng)
+            state["rollouts"] += 3 * config.batch_size
+        else:
+            loss, grad = split_loss_and_grad(problem, robot, base, theta, batch, config.splits, config.clip_scenarios)
+            state["rollouts"] += config.batch_size
         finite = bool(jnp.isfinite(loss)) and all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grad))
         if finite:
             theta, opt_state = apply(theta, opt_state, grad, loop["step_scale"])

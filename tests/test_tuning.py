@@ -222,6 +222,9 @@ def test_cli_tune_writes_gains_history_and_held_out_summaries(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["tune", "--out", str(tmp_path / "x"), "--clip-scenarios", "1.5"])
     assert "--clip-scenarios = 1.5" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["tune", "--out", str(tmp_path / "x"), "--switch-correction", "2"])
+    assert "--switch-correction = 2.0" in capsys.readouterr().err
 
 
 def test_non_finite_gradient_skips_the_step_and_never_writes_nan(tmp_path, monkeypatch):
@@ -268,6 +271,11 @@ def test_tune_config_errors_name_the_field():
             tu.TuneConfig(clip_scenarios=bad)
     with pytest.raises(ValueError, match=r"clip_scenarios.*cmaes"):
         tu.TuneConfig(method="cmaes", clip_scenarios=0.5)
+    for bad in (-0.1, 1.5, float("nan"), True):
+        with pytest.raises(ValueError, match="switch_correction"):
+            tu.TuneConfig(switch_correction=bad)
+    with pytest.raises(ValueError, match=r"switch_correction.*smoothed"):
+        tu.TuneConfig(method="smoothed", switch_correction=0.9)
 
 
 def test_smoothed_gradient_estimates_the_gradient():
@@ -283,6 +291,44 @@ def test_smoothed_gradient_estimates_the_gradient():
     # Across a step of the loss (a switch) it sees the jump, where a derivative sees nothing.
     g = tu.smoothed_gradient(np.heaviside(0.1 * eps[:, 0], 0), np.heaviside(-0.1 * eps[:, 0], 0), eps, 0.1)
     assert g[0] == pytest.approx(1 / (0.1 * np.sqrt(2 * np.pi)), rel=0.05)  # the step's smoothed slope
+
+
+def test_switch_correction_adds_only_what_the_gradient_misses():
+    rng = np.random.default_rng(1)
+    n, sigma = 20000, 0.1
+    a, x = np.array([1.0, -2.0, 0.5]), np.array([0.3, 0.1, -0.2])
+    eps = rng.normal(size=(n, 3))
+
+    def quadratic(y):
+        return np.sum(a * y**2, axis=-1)
+
+    # A smooth loss: the central difference is the gradient's slope exactly, so nothing is missed.
+    slopes = np.broadcast_to(2 * a * x, (n, 3))
+    c = tu.switch_correction(quadratic(x + sigma * eps), quadratic(x - sigma * eps), eps, slopes, sigma)
+    np.testing.assert_allclose(c, 0.0, atol=1e-12)
+    # A step (a switch) half a smoothing radius away, on top of it, of a height of each
+    # scenario's own (uniform in [0, 1]): the gradient sees only the quadratic, the correction
+    # adds the step's smoothed slope E[height] phi(0.5) / sigma along the first axis (phi the
+    # normal density), within 4 standard errors; only the scenarios whose pair straddles the step
+    # contribute.
+    height = rng.uniform(size=n)
+
+    def step(y):
+        return height * np.heaviside(y[:, 0] - (x[0] + 0.5 * sigma), 0)
+
+    plus = quadratic(x + sigma * eps) + step(x + sigma * eps)
+    minus = quadratic(x - sigma * eps) + step(x - sigma * eps)
+    c = tu.switch_correction(plus, minus, eps, slopes, sigma)
+    per = (plus - minus) / (2 * sigma) - np.sum(eps * slopes, axis=1)
+    se = np.std(per[:, None] * eps, axis=0) / np.sqrt(n)
+    expected = np.array([0.5 * np.exp(-0.125) / np.sqrt(2 * np.pi) / sigma, 0.0, 0.0])
+    assert np.all(np.abs(c - expected) < 4 * se), (c, expected, se)
+    # Clipped at a quantile, no scenario's missed slope counts for more than that quantile's.
+    clipped = tu.switch_correction(plus, minus, eps, slopes, sigma, quantile=0.9)
+    limit = np.quantile(np.abs(per), 0.9)
+    assert 0 < limit < np.max(np.abs(per))
+    np.testing.assert_allclose(clipped, np.mean(np.clip(per, -limit, limit)[:, None] * eps, axis=0), rtol=1e-12)
+    assert np.linalg.norm(clipped) < np.linalg.norm(c)
 
 
 @pytest.mark.slow  # compiles a forward-mode rollout with 33 tangents
@@ -344,24 +390,32 @@ def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "method, backtrack, clip",
+    "method, backtrack, clip, correction",
     [
-        ("grad", False, 0.0),
-        ("grad", True, 0.0),
-        ("grad", False, 0.5),
-        ("smoothed", False, 0.0),
-        pytest.param("cmaes", False, 0.0, marks=pytest.mark.slow),
+        ("grad", False, 0.0, 0.0),
+        ("grad", True, 0.0, 0.0),
+        ("grad", False, 0.5, 0.0),
+        ("grad", False, 0.0, 0.9),
+        ("smoothed", False, 0.0, 0.0),
+        pytest.param("cmaes", False, 0.0, 0.0, marks=pytest.mark.slow),
     ],
 )
-def test_interrupted_tuning_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, method, backtrack, clip):
+def test_interrupted_tuning_resumes_to_the_uninterrupted_result(
+    tmp_path, monkeypatch, method, backtrack, clip, correction
+):
     # The sizes and parameters of the CLI test above, so the programs are compiled once for both.
     # Long steps with backtracking, so that the run backtracks.
     lr = 3.0 if backtrack else 0.05
-    config = _small_config(method=method, backtrack=backtrack, learning_rate=lr, clip_scenarios=clip)
+    config = _small_config(
+        method=method, backtrack=backtrack, learning_rate=lr, clip_scenarios=clip, switch_correction=correction
+    )
     whole = tu.tune(config, tmp_path / "whole", progress=False)
+    # The corrected gradient's two extra forward rollouts of each scenario are counted.
+    assert whole["rollouts"] == config.iterations * config.batch_size * (3 if correction else 1) or method != "grad"
     calls = {"n": 0}
-    real = tu.split_loss_and_grad if method == "grad" else tu.split_population_loss
-    name = "split_loss_and_grad" if method == "grad" else "split_population_loss"
+    name = {"grad": "split_loss_and_grad", "smoothed": "split_population_loss", "cmaes": "split_population_loss"}
+    name = "corrected_loss_and_grad" if correction else name[method]
+    real = getattr(tu, name)
 
     def interrupted(*args):
         calls["n"] += 1
@@ -416,3 +470,24 @@ def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_t
     sliced = {k: (per_slice[0][k] + per_slice[1][k]) / 2 for k in theta}
     for other in (plain, sliced):
         assert np.linalg.norm(flat(grad) - flat(other)) > 1e-3 * np.linalg.norm(flat(other))
+
+
+def test_paired_losses_are_each_scenarios_loss_under_its_own_gains(key):
+    # The corrected gradient's forward rollouts: scenario i under thetas[i] and thetas[N + i],
+    # whatever the slices (sizes of the tests above, so the programs are shared).
+    robot, base = jm.Robot(), jm.Gains()
+    batch = _batch(key, 4, 100)
+    theta = tu.gains_to_theta(base, tu.all_parameters())
+    names = tuple(theta)
+    x = tu.flatten_theta(theta, names)
+    steps = np.random.default_rng(0).normal(size=(8, x.size)) * 0.1
+    points = [tu.unflatten_theta(x + d, theta, names) for d in steps]
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *points)
+    paired = tu.split_paired_losses(EXACT, robot, base, stacked, batch, 2)
+    assert paired.shape == (8,)
+    for j, th in enumerate(points):
+        # Every scenario's loss under gains th, by the gradient program the tests above compiled.
+        losses, _ = tu.split_scenario_grads(EXACT, robot, base, th, batch, 2)
+        # To rounding: another program's kernels (6e-6 relative seen here).
+        assert float(paired[j]) == pytest.approx(float(losses[j % 4]), rel=1e-4, abs=1e-8), j
+    assert not np.allclose(paired[:4], paired[4:])  # the two sets of gains differ
