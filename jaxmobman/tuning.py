@@ -590,27 +590,29 @@ def split_population_loss(problem, robot, base, thetas: dict, scenarios: Scenari
 @functools.partial(jax.jit, static_argnums=0)
 def paired_losses(problem: Problem, robot: Robot, base: Gains, thetas: dict, scenarios: Scenario) -> jax.Array:
     """Losses (2N,) of each of the N scenarios under two parameter sets of its own: scenario
-    ``i`` under ``thetas[i]`` and under ``thetas[N + i]`` (every leaf with a leading axis of 2N)."""
+    ``i`` under ``thetas[i]`` and under ``thetas[N + i]`` (every leaf with a leading axis of 2N).
+    One scan of 2N scenarios."""
     fwd = dataclasses.replace(problem, checkpoint=False)
     twice = jax.tree.map(lambda x: jnp.concatenate([x, x]), scenarios)
     return scenario_losses(fwd, robot, base, thetas, twice, per_scenario=True)
 
 
-def split_paired_losses(problem, robot, base, thetas: dict, scenarios: Scenario, parts: int) -> np.ndarray:
-    """:func:`paired_losses`, the scenarios cut into ``parts`` slices over the local devices as
+def split_paired_losses(
+    problem, robot, base, plus: dict, minus: dict, scenarios: Scenario, parts: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The losses (N,) and (N,) of each scenario ``i`` under ``plus[i]`` and under ``minus[i]``
+    (:func:`paired_losses`), the scenarios cut into ``parts`` slices over the local devices as
     :func:`split_loss_and_grad` cuts them (each scenario's losses do not depend on the cut)."""
-    n = scenarios.batch_size
-    plus = _split(jax.tree.map(lambda x: x[:n], thetas), parts)
-    minus = _split(jax.tree.map(lambda x: x[n:], thetas), parts)
     devices = problem.chunking()[1] or jax.local_devices()
-    pieces = []
-    for i, (sc, p, m) in enumerate(zip(_split(scenarios, parts), plus, minus)):
-        both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), p, m)
-        pieces.append(jax.device_put((robot, base, both, sc), devices[i % len(devices)]))
+    pieces = [
+        jax.device_put(
+            (robot, base, jax.tree.map(lambda a, b: jnp.concatenate([a, b]), p, m), sc), devices[i % len(devices)]
+        )
+        for i, (p, m, sc) in enumerate(zip(_split(plus, parts), _split(minus, parts), _split(scenarios, parts)))
+    ]
     program = _kept("paired", paired_losses, problem, pieces[0], jax.tree.structure(0))
-    out = [np.asarray(program(*args)) for args in pieces]
-    half = n // parts
-    return np.concatenate([o[:half] for o in out] + [o[half:] for o in out])
+    halves = [np.split(np.asarray(program(*args)), 2) for args in pieces]
+    return np.concatenate([h[0] for h in halves]), np.concatenate([h[1] for h in halves])
 
 
 def switch_correction(
@@ -649,17 +651,18 @@ def corrected_loss_and_grad(
     its own drawn from ``rng``; the gradient in ``theta``'s dtype."""
     losses, grads = split_scenario_grads(problem, robot, base, theta, scenarios, config.splits)
     n, names = scenarios.batch_size, config.parameters
-    if config.clip_scenarios:
-        grad, _ = clipped_mean(grads, config.clip_scenarios)
-    else:
-        grad = {k: np.mean(np.asarray(v, np.float64), axis=0) for k, v in grads.items()}
+    grad, _ = clipped_mean(grads, config.clip_scenarios or 1.0)  # quantile 1: the plain mean
     slopes = np.concatenate([np.asarray(grads[k], np.float64).reshape(n, -1) for k in names], axis=1)
     x = flatten_theta(theta, names)
     eps = rng.normal(size=(n, x.size))
-    points = [unflatten_theta(x + sign * SMOOTHING * e, theta, names) for sign in (1.0, -1.0) for e in eps]
-    stacked = jax.tree.map(lambda *a: jnp.stack(a), *points)
-    paired = split_paired_losses(problem, robot, base, stacked, scenarios, config.splits)
-    correction = switch_correction(paired[:n], paired[n:], eps, slopes, SMOOTHING, config.switch_correction)
+
+    def points(sign: float) -> dict:
+        return jax.tree.map(
+            lambda *a: jnp.stack(a), *(unflatten_theta(x + sign * SMOOTHING * e, theta, names) for e in eps)
+        )
+
+    plus, minus = split_paired_losses(problem, robot, base, points(1.0), points(-1.0), scenarios, config.splits)
+    correction = switch_correction(plus, minus, eps, slopes, SMOOTHING, config.switch_correction)
     total = flatten_theta(grad, names) + correction
     return jnp.asarray(np.mean(losses.astype(np.float64)), losses.dtype), unflatten_theta(total, theta, names)
 

@@ -410,11 +410,11 @@ def test_interrupted_tuning_resumes_to_the_uninterrupted_result(
         method=method, backtrack=backtrack, learning_rate=lr, clip_scenarios=clip, switch_correction=correction
     )
     whole = tu.tune(config, tmp_path / "whole", progress=False)
-    # The corrected gradient's two extra forward rollouts of each scenario are counted.
-    assert whole["rollouts"] == config.iterations * config.batch_size * (3 if correction else 1) or method != "grad"
+    if method == "grad":  # the corrected gradient's two extra forward rollouts of each scenario are counted
+        assert whole["rollouts"] == config.iterations * config.batch_size * (3 if correction else 1)
     calls = {"n": 0}
-    name = {"grad": "split_loss_and_grad", "smoothed": "split_population_loss", "cmaes": "split_population_loss"}
-    name = "corrected_loss_and_grad" if correction else name[method]
+    name = "split_loss_and_grad" if method == "grad" else "split_population_loss"
+    name = "corrected_loss_and_grad" if correction else name
     real = getattr(tu, name)
 
     def interrupted(*args):
@@ -482,8 +482,13 @@ def test_paired_losses_are_each_scenarios_loss_under_its_own_gains(key):
     x = tu.flatten_theta(theta, names)
     steps = np.random.default_rng(0).normal(size=(8, x.size)) * 0.1
     points = [tu.unflatten_theta(x + d, theta, names) for d in steps]
-    stacked = jax.tree.map(lambda *a: jnp.stack(a), *points)
-    paired = tu.split_paired_losses(EXACT, robot, base, stacked, batch, 2)
+
+    def stacked(some):
+        return jax.tree.map(lambda *a: jnp.stack(a), *some)
+
+    paired = np.concatenate(
+        tu.split_paired_losses(EXACT, robot, base, stacked(points[:4]), stacked(points[4:]), batch, 2)
+    )
     assert paired.shape == (8,)
     for j, th in enumerate(points):
         # Every scenario's loss under gains th, by the gradient program the tests above compiled.
