@@ -5,12 +5,14 @@
 
 A thin wrapper of :func:`jaxmobman.tuning_study.run_study`: for every seed, every gradient budget
 (``--iterations``) and every parameter set (``--sets``: ``W,K,alpha_max`` and ``all``, every
-continuous gain the controller reads), runs the three methods on the seed's training and
-validation sets, the gradient-free ones with ``--budget-ratio`` times the gradient's rollouts;
-evaluates each method's gains on the seed's held-out set along the way (learning curves) and at
-the end; writes ``study.json`` (held-out loss with 95 % t intervals over seeds, pooled success
-with Wilson intervals, the rollouts the gradient needed to reach CMA-ES's final held-out loss),
-``study_curves.png`` and one folder per run. An interrupted study resumes where it stopped.
+continuous gain the controller reads), runs the methods (the gradient, with ``--clip-scenarios``
+its clipped form and with ``--switch-correction`` its switch-corrected form; the smoothed gradient,
+CMA-ES and random search) on the seed's training and validation sets, the gradient-free ones with
+``--budget-ratio`` times the gradient's rollouts; evaluates each method's gains on the seed's
+held-out set along the way (learning curves) and at the end; writes ``study.json`` (held-out loss
+with 95 % t intervals over seeds, pooled success with Wilson intervals, the rollouts the gradient
+needed to reach CMA-ES's final held-out loss), ``study_curves.png`` and one folder per run. An
+interrupted study resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -62,12 +64,22 @@ def main(argv: list[str] | None = None) -> int:
         help="also run the gradient with each scenario's gradient clipped at the Q-quantile of its minibatch's "
         "(grad_clip; default 0: not run)",
     )
+    parser.add_argument(
+        "--switch-correction",
+        type=float,
+        default=0.0,
+        metavar="Q",
+        help="also run the gradient with the switch correction, its missed slopes clipped at the Q-quantile "
+        "(grad_switch, 3x the gradient's rollouts; default 0: not run)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if not args.budget_ratio > 0:
         parser.error(f"--budget-ratio = {args.budget_ratio}: expected > 0")
-    if not 0 <= args.clip_scenarios <= 1:
-        parser.error(f"--clip-scenarios = {args.clip_scenarios}: expected 0 (off) or a quantile in (0, 1]")
+    for flag in ("clip_scenarios", "switch_correction"):
+        value = getattr(args, flag)
+        if not 0 <= value <= 1:
+            parser.error(f"--{flag.replace('_', '-')} = {value}: expected 0 (off) or a quantile in (0, 1]")
 
     from jaxmobman.tuning_study import check_study
 
@@ -113,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         validate_every=args.validate_every,
         progress=not args.no_progress,
         clip_scenarios=args.clip_scenarios,
+        switch_correction=args.switch_correction,
     )
     print(format_study(study))
     print(f"wrote {Path(args.out) / 'study.json'} and {Path(args.out) / 'study_curves.png'}")

@@ -169,6 +169,7 @@ def _finish(fig, path):
 _METHOD_COLOURS = {
     "grad": "tab:blue",
     "grad_clip": "tab:purple",
+    "grad_switch": "tab:cyan",
     "smoothed": "tab:green",
     "cmaes": "tab:red",
     "random": "tab:gray",
@@ -210,19 +211,27 @@ def study_curves_figure(runs: list[dict], path: str | Path | None = None):
     """Held-out learning curves of a tuning study (:func:`jaxmobman.tuning_study.run_study`): the
     held-out loss of each method's best-so-far gains, over the defaults' held-out loss on the same
     set (so the seeds' different sets share one scale), against the training rollouts; one panel
-    per parameter set and budget, one line per seed and method."""
+    per parameter set and budget, a thin line per seed and method and, where a method's seeds were
+    validated at the same rollouts, a thick one for their mean."""
     panels = sorted({(r["set"], r["iterations"]) for r in runs}, key=lambda k: (str(k[0]), k[1]))
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False)
     for ax, (label, its) in zip(axes[0], panels):
-        labelled = set()
+        seeds: dict[str, list] = {}
         for run in (r for r in runs if (r["set"], r["iterations"]) == (label, its)):
             defaults = run["result"]["table"]["defaults"]["loss"]
             for method, curve in run["curves"].items():
                 x = [p["rollouts"] for p in curve]
                 y = [p["test_loss"] / defaults for p in curve]
-                name = None if method in labelled else method
-                labelled.add(method)
-                ax.plot(x, y, "-", color=_METHOD_COLOURS.get(method), alpha=0.8, label=name, drawstyle="steps-post")
+                seeds.setdefault(method, []).append((x, y))
+                ax.plot(x, y, "-", color=_METHOD_COLOURS.get(method), alpha=0.25, lw=0.8, drawstyle="steps-post")
+        for method, lines in seeds.items():
+            colour = _METHOD_COLOURS.get(method)
+            if len(lines) > 1 and all(x == lines[0][0] for x, _ in lines):
+                mean = np.mean([y for _, y in lines], axis=0)
+                name = f"{method} (mean of {len(lines)} seeds)"
+                ax.plot(lines[0][0], mean, "-", color=colour, lw=2.2, label=name, drawstyle="steps-post")
+            else:
+                ax.plot([], [], "-", color=colour, label=method)
         ax.axhline(1.0, color="k", ls="--", lw=0.8, alpha=0.5)
         ax.set_xscale("symlog", linthresh=100)
         ax.set_xlim(left=0)

@@ -1028,6 +1028,7 @@ def compare_methods(
     parameters: tuple[str, ...] = DEFAULT_PARAMETERS,
     problem: Problem | None = None,
     clip_scenarios: float = 0.0,
+    switch_correction: float = 0.0,
 ) -> dict:
     """Gradient tuning against CMA-ES and random search on the same sets, held-out evaluation.
 
@@ -1037,7 +1038,9 @@ def compare_methods(
     ``out/<method>/``; writes ``out/results.json`` (the held-out table, and how many rollouts the
     gradient run needed to reach CMA-ES's best validation loss) and ``out/tuning_curves.png``.
     ``clip_scenarios`` > 0 adds ``grad_clip``: the gradient run with its scenarios' gradients
-    clipped at that quantile (``TuneConfig.clip_scenarios``), on the same budget.
+    clipped at that quantile (``TuneConfig.clip_scenarios``), on the same budget; ``switch_correction``
+    > 0 adds ``grad_switch``: the gradient run with the switch correction at that quantile
+    (``TuneConfig.switch_correction``), on the same steps (so with 3x the gradient's rollouts).
     Returns the results, with each method's history under ``histories``.
     """
     from jaxmobman.plots import tuning_curves_figure
@@ -1055,6 +1058,8 @@ def compare_methods(
     configs = {"grad": TuneConfig(method="grad", iterations=iterations, validate_every=validate_every, **common)}
     if clip_scenarios:
         configs["grad_clip"] = dataclasses.replace(configs["grad"], clip_scenarios=clip_scenarios)
+    if switch_correction:
+        configs["grad_switch"] = dataclasses.replace(configs["grad"], switch_correction=switch_correction)
     configs |= {
         "cmaes": TuneConfig(method="cmaes", iterations=generations, validate_every=every, **common),
         "random": TuneConfig(method="random", iterations=generations, validate_every=every, **common),

@@ -51,9 +51,10 @@ from jaxmobman.tuning import (
     held_out_set,
 )
 
-METHODS = ("grad", "grad_clip", "smoothed", "cmaes", "random")
-#: The study's gradient runs: the plain one, and (``clip_scenarios`` > 0) the clipped one.
-GRADIENT_RUNS = ("grad", "grad_clip")
+METHODS = ("grad", "grad_clip", "grad_switch", "smoothed", "cmaes", "random")
+#: The study's gradient runs: the plain one, (``clip_scenarios`` > 0) the clipped one and
+#: (``switch_correction`` > 0) the switch-corrected one.
+GRADIENT_RUNS = ("grad", "grad_clip", "grad_switch")
 
 
 def _write(path: Path, data) -> None:
@@ -140,14 +141,15 @@ def run_study(
     progress: bool = True,
     log: Callable[[str], None] = print,
     clip_scenarios: float = 0.0,
+    switch_correction: float = 0.0,
 ) -> dict:
     """Run (or resume) the study and write ``out/study.json`` and ``out/study_curves.png``.
 
     ``parameter_sets`` maps a label to tuned fields (default: ``{"W,K,alpha_max":
     DEFAULT_PARAMETERS, "all": every continuous gain the controller reads}``). CMA-ES and random
     search use CMA-ES's default population for the number of tuned scalars. ``clip_scenarios``
-    > 0 adds the clipped gradient run ``grad_clip`` (:func:`~jaxmobman.tuning.compare_methods`).
-    Returns the study.
+    > 0 adds the clipped gradient run ``grad_clip``, ``switch_correction`` > 0 the switch-corrected
+    one ``grad_switch`` (:func:`~jaxmobman.tuning.compare_methods`). Returns the study.
     """
     from jaxmobman.plots import study_curves_figure
 
@@ -181,6 +183,7 @@ def run_study(
                     parameters=parameters,
                     problem=problem,
                     clip_scenarios=clip_scenarios,
+                    switch_correction=switch_correction,
                 )
                 test = held_out_set(seed, n_train, n_val, n_test, GeneratorConfig(horizon=horizon), robot)
                 curves = _curves(folder, result["histories"], problem, robot, test)
@@ -195,6 +198,7 @@ def run_study(
         n_val=n_val,
         horizon=horizon,
         clip_scenarios=clip_scenarios,
+        switch_correction=switch_correction,
     )
     _write(out / "study.json", study)
     study_curves_figure(runs, out / "study_curves.png")
@@ -286,14 +290,14 @@ def _against_cmaes(member: dict, run: str) -> dict:
 def format_study(study: dict) -> str:
     """The aggregate as a text table."""
     lines = [f"held-out sets of {study['n_test']} scenarios; loss: mean over seeds [95 % t interval]"]
-    lines.append(f"{'set':<16}{'iters':>6}{'method':>9}{'rollouts':>10}{'held-out loss':>30}{'success [95 %]':>28}")
+    lines.append(f"{'set':<16}{'iters':>6}{'method':>12}{'rollouts':>10}{'held-out loss':>30}{'success [95 %]':>28}")
     for row in study["rows"]:
         for method, cell in row["methods"].items():
             lo, hi = cell["test_loss_ci95"]
             slo, shi = cell["success_ci95"]
             rollouts = int(np.mean(cell["rollouts"]))
             lines.append(
-                f"{row['set']:<16}{row['iterations']:>6}{method:>9}{rollouts:>10,}"
+                f"{row['set']:<16}{row['iterations']:>6}{method:>12}{rollouts:>10,}"
                 f"{cell['test_loss_mean']:>12.4f} [{lo:.4f}, {hi:.4f}]"
                 f"{cell['success_rate']:>10.4f} [{slo:.4f}, {shi:.4f}]"
             )

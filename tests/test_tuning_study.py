@@ -88,6 +88,26 @@ def test_summary_pools_success_and_pairs_the_loss_difference_by_seed():
     assert "grad_clip - CMA-ES held-out loss, paired by seed: -0.0750" in text and "seed 1: 0.060" in text
 
 
+def test_study_curves_draw_each_methods_mean_over_seeds_where_their_validations_align():
+    from jaxmobman.plots import study_curves_figure
+
+    table = [(1.0, 1.0, 320), (1.5, 1.0, 1600), (1.8, 1.0, 1600)]  # grad, CMA-ES, random
+    runs = [
+        _run(0, [(2.0, 1.0, 0), *table], grad_curve=[(0, 2.0), (320, 1.0)]),
+        _run(1, [(4.0, 1.0, 0), *table], grad_curve=[(0, 4.0), (320, 1.0)]),
+    ]
+    runs[1]["curves"]["cmaes"] = [{"rollouts": 0, "test_loss": 4.0}, {"rollouts": 800, "test_loss": 3.5}]
+    runs[0]["curves"]["cmaes"] = [{"rollouts": 0, "test_loss": 2.0}, {"rollouts": 640, "test_loss": 1.5}]
+    fig = study_curves_figure(runs)
+    lines = {line.get_label(): line for line in fig.axes[0].get_lines()}
+    # Over the defaults' loss of each seed: 1 and 1 at the start, 0.5 and 0.25 after 320 rollouts.
+    mean = lines["grad (mean of 2 seeds)"]
+    assert list(mean.get_xdata()) == [0, 320] and np.allclose(mean.get_ydata(), [1.0, 0.375])
+    # CMA-ES's seeds were validated at other rollouts: no mean is drawn, the name stays in the legend.
+    assert "cmaes" in lines and len(lines["cmaes"].get_xdata()) == 0
+    assert "cmaes (mean of 2 seeds)" not in lines
+
+
 def test_gradient_spread_against_the_raw_gradients():
     rng = np.random.default_rng(1)
     grads = np.array([1.0, 0.5, 0.0]) + 0.3 * rng.normal(size=(40, 3))
@@ -144,6 +164,11 @@ def _refusal(script: str, *flags: str) -> str:
             ("--clip-scenarios", "2"),
             ("--clip-scenarios = 2.0: expected 0 (off) or a quantile in (0, 1]",),
         ),
+        (
+            "tune_compare.py",
+            ("--switch-correction", "-0.5"),
+            ("--switch-correction = -0.5: expected 0 (off) or a quantile in (0, 1]",),
+        ),
         ("tune_compare.py", ("--seeds", "0,1,0"), ("--seeds = (0, 1, 0): expected distinct integers >= 0",)),
         ("tune_compare.py", ("--iterations", "0"), ("--iterations = (0,): expected distinct integers >= 1",)),
         ("tune_compare.py", ("--sets", ";"), ("expected at least one parameter set",)),
@@ -198,13 +223,18 @@ def test_study_runs_end_to_end_and_resumes(tmp_path):
         "--no-progress",
         "--clip-scenarios",
         "0.5",
+        "--switch-correction",
+        "0.9",
     ]
     # Two devices (the default suite's other commands run on one, tests/conftest.py): the minibatch
     # halves of the tuning run on a device each, compiled on a thread each.
     env = dict(os.environ, JAXMOBMAN_HOST_DEVICES="2")
     first = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, env=env)
     assert first.returncode == 0, first.stderr[-2000:]
-    assert "grad_clip" in json.loads((tmp_path / "study.json").read_text())["rows"][0]["methods"]
+    row = json.loads((tmp_path / "study.json").read_text())["rows"][0]
+    assert {"grad_clip", "grad_switch"} <= set(row["methods"]) and "grad_switch_vs_cmaes" in row
+    # The switch-corrected run spends three rollouts a scenario a step: counted, not hidden.
+    assert row["methods"]["grad_switch"]["rollouts"] == [3 * r for r in row["methods"]["grad"]["rollouts"]]
     for name in ("study.json", "study_curves.png", "W_K_alpha_max/it2/seed0/held_out_curves.json"):
         assert (tmp_path / name).exists(), name
     before = (tmp_path / "study.json").read_text()
