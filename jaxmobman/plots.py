@@ -210,12 +210,14 @@ def tuning_curves_figure(histories: dict, path: str | Path | None = None):
 def study_curves_figure(runs: list[dict], path: str | Path | None = None):
     """Held-out learning curves of a tuning study (:func:`jaxmobman.tuning_study.run_study`): the
     held-out loss of each method's best-so-far gains, over the defaults' held-out loss on the same
-    set (so the seeds' different sets share one scale), against the training rollouts; one panel
-    per parameter set and budget, a thin line per seed and method and, where a method's seeds were
-    validated at the same rollouts, a thick one for their mean."""
-    panels = sorted({(r["set"], r["iterations"]) for r in runs}, key=lambda k: (str(k[0]), k[1]))
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False)
-    for ax, (label, its) in zip(axes[0], panels):
+    set (so the seeds' different sets share one scale), against the training rollouts; a row of
+    panels per parameter set, a column per budget, a thin line per seed and method and, where a
+    method's seeds were validated at the same rollouts, a thick one for their mean."""
+    sets = sorted({r["set"] for r in runs}, key=str)
+    budgets = sorted({r["iterations"] for r in runs})
+    fig, axes = plt.subplots(len(sets), len(budgets), figsize=(5.2 * len(budgets), 4.2 * len(sets)), squeeze=False)
+    panels = [(ax, label, its) for row, label in zip(axes, sets) for ax, its in zip(row, budgets)]
+    for ax, label, its in panels:
         seeds: dict[str, list] = {}
         for run in (r for r in runs if (r["set"], r["iterations"]) == (label, its)):
             defaults = run["result"]["table"]["defaults"]["loss"]
