@@ -103,3 +103,34 @@ def test_bench_runs_from_a_normal_install_and_writes_a_record_with_its_ratios(in
     assert record["controllers"]["qp"]["ratio_vs_paper"] == pytest.approx(
         record["controllers"]["qp"]["env_steps_per_s"] / record["env_steps_per_s"]
     )
+
+
+def test_gradient_cuts_refuse_an_unknown_or_repeated_cut_and_undo_their_patch(capsys):
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import gradient_cuts as gc
+    from jaxmobman.controllers import paper
+
+    with pytest.raises(SystemExit):
+        gc.main(["--cuts", "bounds,plant"])
+    err = capsys.readouterr().err
+    assert "--cuts" in err and "'plant'" in err and "input_gradients" in err  # the flag, the value, the choices
+    with pytest.raises(ValueError, match="distinct"):
+        gc.check_cuts(["bounds", "bounds"])
+    originals = (paper.make_context, paper.PaperController.input_bounds)
+    for name in ("context", "bounds"):
+        with gc.cut(name):
+            assert (paper.make_context, paper.PaperController.input_bounds) != originals
+        assert (paper.make_context, paper.PaperController.input_bounds) == originals
+
+
+@pytest.mark.slow  # about 60 s: three gradient programs compile
+def test_a_gradient_cut_changes_the_gradient_not_the_loss():
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import gradient_cuts as gc
+
+    record = gc.run(n=8, horizon=50, repeats=2, cuts=("pseudo_inverse",), log=lambda _: None)
+    r = record["pseudo_inverse"]
+    assert r["gradient_changed"]  # J̄*'s dependence on q carries a cotangent in 2.5 s of driving
+    assert r["loss_relative_change"] < 1e-5  # the values are the same, to rounding
+    assert np.isfinite(r["speedup_mean"]) and r["speedup_mean"] > 0 and r["over_forward"] > 0
+    assert record["gradient"]["over_forward"] > 0 and record["forward"]["s"] > 0
