@@ -43,6 +43,8 @@ CUTS: dict[str, tuple[str, tuple]] = {
     "clearance": ("the context's clearances", ("context", ("clearance",))),
     "normals": ("the context's normals and n.h", ("context", ("n_dot_h", "normal_x", "normal_y"))),
     "manipulability": ("the context's manipulabilities", ("context", ("manipulability", "arm_manipulability"))),
+    "context_configuration": ("the context's configuration and arm terms (ctx.q, ctx.arm)", ("context", ("q", "arm"))),
+    "context_gains": ("the gains as the constraints read them (ctx.gains)", ("context", ("gains",))),
     "bounds": ("the damped bounds (input_bounds)", ("jaxmobman.controllers.paper:PaperController", "input_bounds")),
     "input_gradients": ("the constraints' input gradients", ("jaxmobman.linalg:ScalarForm", "input_gradients")),
     "tangential": ("the tangential input", ("jaxmobman.controllers.paper:PaperController", "_tangential_input")),
