@@ -32,6 +32,22 @@ def _mb(compiled) -> float | None:
     return total / 2**20
 
 
+def tuning_problem(n: int, horizon: int, tier: str = "kinematic"):
+    """``(robot, gains, theta, scenarios, problem)``: what this benchmark differentiates, the tuning
+    loss of W, K, alpha_max at the default gains over ``n`` random scenarios of ``horizon`` steps."""
+    import jax
+
+    import jaxmobman as jm
+    from jaxmobman import tuning as tu
+    from jaxmobman.plants import make_plant
+    from jaxmobman.scenario import GeneratorConfig
+
+    robot, base = jm.Robot(), jm.Gains()
+    batch = jm.random_scenarios(jax.random.key(0), n, GeneratorConfig(horizon=horizon), robot)
+    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    return robot, base, theta, batch, tu.Problem(plant=make_plant(tier, robot))
+
+
 def run(
     n: int = 1024, horizon: int = 2000, repeats: int = 2, log=print, tier: str = "kinematic", dump: str | None = None
 ) -> dict:
@@ -40,16 +56,11 @@ def run(
 
     import jax
 
-    import jaxmobman as jm
     from benchmarks.profile_sweep import _before_fusion, recomputation
     from jaxmobman import tuning as tu
     from jaxmobman.plants import make_plant
-    from jaxmobman.scenario import GeneratorConfig
 
-    robot, base = jm.Robot(), jm.Gains()
-    batch = jm.random_scenarios(jax.random.key(0), n, GeneratorConfig(horizon=horizon), robot)
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
-    problem = tu.Problem(plant=make_plant(tier, robot))
+    robot, base, theta, batch, problem = tuning_problem(n, horizon, tier)
     plain = dataclasses.replace(problem, checkpoint=False)
     programs = {"forward": lambda th, sc: tu.batch_loss(plain, robot, base, th, sc)}
     if tier == "kinematic":  # reverse mode (MJX's solver loop has none)

@@ -8,15 +8,14 @@ its speed-up over the full one bounds what that part's reverse pass costs in the
 The profiler's attribution of kernels to parts misled here (README, performance): a part the
 profiler gave a fifth of the time to saved nothing when its reverse pass was made cheaper.
 
-One process, one device, float32, the tuning loss over W, K, alpha_max (as
-``benchmarks/gradient.py``). Every program is compiled first (compile time apart), then all are
+One process, one device, float32, the tuning loss over W, K, alpha_max
+(``benchmarks.gradient.tuning_problem``). Every program is compiled first (compile time apart), then all are
 timed alternately, ``repeats`` times, so each meets the same moments of a noisy machine. The record
 has the forward's and the full gradient's best times and, for each cut, its best time, the mean of
 its paired speed-ups over the full gradient with two standard errors, its time over the
 forward's, whether its gradient differs from the full one (where it does not, the part passed no
 cotangent in these scenarios: a damper that never engaged, say) and how far its loss is from the
-full program's (a cut leaves the values; XLA may
-round a differently fused program differently).
+full program's (a cut leaves the values; XLA may round a differently fused program differently).
 """
 
 from __future__ import annotations
@@ -105,22 +104,18 @@ def run(n: int = 1024, horizon: int = 300, repeats: int = 5, cuts: tuple[str, ..
     import dataclasses
 
     import jax
+    import jax.flatten_util
     import numpy as np
 
-    import jaxmobman as jm
+    from benchmarks.gradient import tuning_problem
     from jaxmobman import tuning as tu
-    from jaxmobman.plants import make_plant
-    from jaxmobman.scenario import GeneratorConfig
 
-    robot, base = jm.Robot(), jm.Gains()
-    batch = jm.random_scenarios(jax.random.key(0), n, GeneratorConfig(horizon=horizon), robot)
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
-    problem = tu.Problem(plant=make_plant("kinematic", robot))
+    robot, base, theta, batch, problem = tuning_problem(n, horizon)
     plain = dataclasses.replace(problem, checkpoint=False)
 
     def program(name: str) -> Callable:
         """A new function for each program, so ``jax.jit`` traces each afresh (under its cut)."""
-        if name == "forward":
+        if name == "forward":  # as benchmarks/gradient.py times it
             return lambda th, sc: tu.batch_loss(plain, robot, base, th, sc)
         return jax.value_and_grad(lambda th, sc: tu.batch_loss(problem, robot, base, th, sc))
 
@@ -140,7 +135,7 @@ def run(n: int = 1024, horizon: int = 300, repeats: int = 5, cuts: tuple[str, ..
             t0 = time.perf_counter()
             jax.block_until_ready(compiled(theta, batch))
             times[name].append(time.perf_counter() - t0)
-    full = np.concatenate([np.ravel(g) for g in jax.tree.leaves(outputs["gradient"][1])])
+    full = jax.flatten_util.ravel_pytree(outputs["gradient"][1])[0]
     for name in programs:
         record[name]["s"] = min(times[name])
     record["gradient"]["over_forward"] = record["gradient"]["s"] / record["forward"]["s"]
@@ -151,7 +146,7 @@ def run(n: int = 1024, horizon: int = 300, repeats: int = 5, cuts: tuple[str, ..
     for name in cuts:
         speedups = [g / c for g, c in zip(times["gradient"], times[name])]
         spread = 2 * statistics.stdev(speedups) / math.sqrt(len(speedups)) if len(speedups) > 1 else float("nan")
-        grads = np.concatenate([np.ravel(g) for g in jax.tree.leaves(outputs[name][1])])
+        grads = jax.flatten_util.ravel_pytree(outputs[name][1])[0]
         record[name] |= {
             "speedup_mean": statistics.fmean(speedups),
             "speedup_2se": spread,

@@ -105,10 +105,19 @@ def test_bench_runs_from_a_normal_install_and_writes_a_record_with_its_ratios(in
     )
 
 
+def _gradient_cuts():
+    """``benchmarks/gradient_cuts.py`` as a module (the scripts import ``benchmarks`` from the root)."""
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from benchmarks import gradient_cuts
+
+    return gradient_cuts
+
+
 def test_gradient_cuts_refuse_an_unknown_or_repeated_cut_and_undo_their_patch(capsys):
-    sys.path.insert(0, str(ROOT))
-    from benchmarks import gradient_cuts as gc
     from jaxmobman.controllers import paper
+
+    gc = _gradient_cuts()
 
     with pytest.raises(SystemExit):
         gc.main(["--cuts", "bounds,plant"])
@@ -125,10 +134,7 @@ def test_gradient_cuts_refuse_an_unknown_or_repeated_cut_and_undo_their_patch(ca
 
 @pytest.mark.slow  # about 60 s: three gradient programs compile
 def test_a_gradient_cut_changes_the_gradient_not_the_loss():
-    sys.path.insert(0, str(ROOT))
-    from benchmarks import gradient_cuts as gc
-
-    record = gc.run(n=8, horizon=50, repeats=2, cuts=("pseudo_inverse",), log=lambda _: None)
+    record = _gradient_cuts().run(n=8, horizon=50, repeats=2, cuts=("pseudo_inverse",), log=lambda _: None)
     r = record["pseudo_inverse"]
     assert r["gradient_changed"]  # J̄*'s dependence on q carries a cotangent in 2.5 s of driving
     assert r["loss_relative_change"] < 1e-5  # the values are the same, to rounding
