@@ -24,27 +24,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-from jaxmobman.cli import _positive_int
-
-
-def _ints(flag):
-    def parse(text):
-        try:
-            values = tuple(int(x) for x in text.split(",") if x.strip())
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{flag} = {text!r}: expected comma-separated integers") from None
-        if not values:
-            raise argparse.ArgumentTypeError(f"{flag} = {text!r}: expected at least one integer")
-        return values
-
-    return parse
+from jaxmobman.cli import _int_list, _positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/tune_compare")
-    parser.add_argument("--seeds", type=_ints("--seeds"), default=(0, 1, 2), help="default 0,1,2")
-    parser.add_argument("--iterations", type=_ints("--iterations"), default=(60, 150), help="gradient budgets")
+    parser.add_argument("--seeds", type=_int_list("--seeds"), default=(0, 1, 2), help="default 0,1,2")
+    parser.add_argument("--iterations", type=_int_list("--iterations"), default=(60, 150), help="gradient budgets")
     parser.add_argument(
         "--sets", default="W,K,alpha_max;all", help="parameter sets separated by ';' (default 'W,K,alpha_max;all')"
     )

@@ -17,6 +17,11 @@ generations on C MuJoCo rollouts of the same training scenarios, from its kinema
 (``--mujoco-parameters``, default W, K, alpha_max), and the result is evaluated on the same C MuJoCo
 held-out scenarios beside the defaults and the kinematic-tuned gains.
 
+With ``--seeds 0,1,2``, each seed (its own training, validation and held-out scenarios) runs into
+``OUT/seed<s>/``, and the seeds are pooled into ``controllers_seeds.json`` and ``.png``: success over
+every seed's held-out scenarios (95 % Wilson), the loss averaged over seeds, and the tuned loss
+minus the defaults' paired by seed (95 % t interval).
+
 With ``--pareto``, instead: each controller tuned once per weighting of the loss's speed term
 (``--speed-weights``), and every tuned set and the defaults placed by held-out unsafe rate,
 5th-percentile clearance and speed ratio (``pareto.json``, ``pareto.png``).
@@ -30,7 +35,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from jaxmobman.cli import _checked, _non_negative_float, _positive_int
+from jaxmobman.cli import _checked, _int_list, _non_negative_float, _positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +52,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=_positive_int("--horizon"), default=1000)
     parser.add_argument("--layout", default="corridor")
     parser.add_argument("--aggressiveness", type=float, default=1.0)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=None, help="default 0")
+    parser.add_argument(
+        "--seeds",
+        type=_int_list("--seeds"),
+        default=None,
+        help="several seeds instead of --seed: each into OUT/seed<s>/, pooled into OUT/controllers_seeds.json",
+    )
     parser.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
@@ -82,6 +93,18 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.batch_size > args.n_train:
         parser.error(f"--batch-size = {args.batch_size}: expected <= --n-train = {args.n_train}")
+    seed = 0 if args.seed is None else args.seed
+    if args.seeds is not None:
+        from jaxmobman.tuning_study import check_distinct
+
+        if args.pareto:
+            parser.error("--seeds: expected a single --seed with --pareto")
+        if args.seed is not None:
+            parser.error("--seeds: expected either --seed or --seeds, not both")
+        try:
+            check_distinct("seeds", args.seeds, 0)
+        except ValueError as exc:
+            parser.error(f"--{exc}")
 
     from jaxmobman.cli import configure_runtime
 
@@ -89,7 +112,14 @@ def main(argv: list[str] | None = None) -> int:
     from jaxmobman import tuning
     from jaxmobman.controllers import CONTROLLERS
     from jaxmobman.scenario import GeneratorConfig
-    from jaxmobman.tuning_study import format_controllers, format_pareto, pareto_fronts, tune_controllers
+    from jaxmobman.tuning_study import (
+        format_controllers,
+        format_controllers_seeds,
+        format_pareto,
+        pareto_fronts,
+        tune_controllers,
+        tune_controllers_seeds,
+    )
 
     names = tuple(n.strip() for n in args.controllers.split(",") if n.strip())
     unknown = [n for n in names if n not in CONTROLLERS]
@@ -118,7 +148,6 @@ def main(argv: list[str] | None = None) -> int:
         n_train=args.n_train,
         n_val=args.n_val,
         n_test=args.n_test,
-        seed=args.seed,
         validate_every=args.validate_every,
         progress=not args.no_progress,
         loss=loss,
@@ -130,19 +159,23 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--speed-weights = {args.speed_weights!r}: expected comma-separated numbers")
         if not weights or any(not w >= 0 for w in weights):
             parser.error(f"--speed-weights = {args.speed_weights!r}: expected numbers >= 0")
-        result = pareto_fronts(args.out, speed_weights=weights, **common)
+        result = pareto_fronts(args.out, speed_weights=weights, seed=seed, **common)
         print(format_pareto(result))
         print(f"wrote {Path(args.out) / 'pareto.json'} and {Path(args.out) / 'pareto.png'}")
         return 0
-    result = tune_controllers(
-        args.out,
+    common.update(
         n_mujoco=args.n_mujoco,
         mujoco_iterations=args.mujoco_iterations,
         mujoco_parameters=mujoco_parameters,
         mujoco_sigma0=args.mujoco_sigma,
         mujoco_w_saturation=args.mujoco_w_saturation,
-        **common,
     )
+    if args.seeds is not None:
+        pooled = tune_controllers_seeds(args.out, seeds=args.seeds, **common)
+        print(format_controllers_seeds(pooled))
+        print(f"wrote {Path(args.out) / 'controllers_seeds.json'} and {Path(args.out) / 'controllers_seeds.png'}")
+        return 0
+    result = tune_controllers(args.out, seed=seed, **common)
     print(format_controllers(result))
     print(f"wrote {Path(args.out) / 'controllers.json'} and {Path(args.out) / 'controllers.png'}")
     return 0

@@ -36,6 +36,22 @@ def _non_negative_float(name: str):
     return _checked(name, float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 
 
+def _int_list(flag: str):
+    """An argparse type: comma-separated integers, at least one (their range is checked where they
+    are used, e.g. ``tuning_study.check_distinct``)."""
+
+    def parse(text: str) -> tuple[int, ...]:
+        try:
+            values = tuple(int(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} = {text!r}: expected comma-separated integers") from None
+        if not values:
+            raise argparse.ArgumentTypeError(f"{flag} = {text!r}: expected at least one integer")
+        return values
+
+    return parse
+
+
 def _part(text: str) -> tuple[int, int]:
     try:
         index, count = (int(x) for x in text.split("/"))

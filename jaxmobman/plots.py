@@ -249,7 +249,8 @@ def study_curves_figure(runs: list[dict], path: str | Path | None = None):
 def controllers_transfer_figure(result: dict, path: str | Path | None = None):
     """Held-out success (95 % Wilson intervals) of every controller with its default and its tuned
     gains, on the kinematic tier and on C MuJoCo (:func:`jaxmobman.tuning_study.tune_controllers`),
-    and with the gains fine-tuned on C MuJoCo where the run has them."""
+    and with the gains fine-tuned on C MuJoCo where the run has them; or the same over several seeds
+    (:func:`jaxmobman.tuning_study.pool_controllers`)."""
     names = list(result["controllers"])
     fine = all("mujoco_fine_tuned" in result["controllers"][n] for n in names)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
@@ -270,6 +271,8 @@ def controllers_transfer_figure(result: dict, path: str | Path | None = None):
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=8)
     axes[0].set_ylabel("success rate (95 % interval)")
+    if "seeds" in result:  # pooled over seeds (tuning_study.pool_controllers)
+        fig.suptitle(f"seeds {', '.join(map(str, result['seeds']))}, each its own scenarios, pooled", fontsize=9)
     fig.tight_layout()
     return _finish(fig, path)
 

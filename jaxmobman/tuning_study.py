@@ -212,14 +212,8 @@ def check_study(seeds, iterations, parameter_sets: dict | None = None) -> None:
     whose labels name distinct folders. Raises ValueError naming the field, the value and what
     was expected."""
 
-    def distinct(name, values, low):
-        values = tuple(values)
-        ok = bool(values) and all(isinstance(v, int) and not isinstance(v, bool) and v >= low for v in values)
-        if not ok or len(set(values)) != len(values):
-            raise ValueError(f"{name} = {values!r}: expected distinct integers >= {low}, at least one")
-
-    distinct("seeds", seeds, 0)
-    distinct("iterations", iterations, 1)
+    check_distinct("seeds", seeds, 0)
+    check_distinct("iterations", iterations, 1)
     if parameter_sets is None:
         return
     if not parameter_sets:
@@ -234,6 +228,15 @@ def check_study(seeds, iterations, parameter_sets: dict | None = None) -> None:
                 f"parameter_sets: labels {other!r} and {label!r} share the folder {_slug(label)!r}: "
                 "expected labels of distinct folders"
             )
+
+
+def check_distinct(name: str, values, low: int) -> None:
+    """Refuse ``values`` unless they are distinct integers >= ``low``, at least one (ValueError
+    naming ``name``, the values and what was expected)."""
+    values = tuple(values)
+    ok = bool(values) and all(isinstance(v, int) and not isinstance(v, bool) and v >= low for v in values)
+    if not ok or len(set(values)) != len(values):
+        raise ValueError(f"{name} = {values!r}: expected distinct integers >= {low}, at least one")
 
 
 def _slug(label: str) -> str:
@@ -512,6 +515,104 @@ def format_controllers(result: dict) -> str:
                 f"   only defaults {p['only_defaults']}, only fine-tuned {p['only_tuned']}; "
                 f"vs kinematic-tuned: only kinematic-tuned {q['only_defaults']}, only fine-tuned {q['only_tuned']}"
             )
+    return "\n".join(lines)
+
+
+#: The cells of a :func:`tune_controllers` entry that :func:`pool_controllers` pools over seeds,
+#: with the paired counts that compare each cell's gains with the first's.
+POOLED_CELLS = {
+    "kinematic": ("kinematic_defaults", "kinematic_tuned", "kinematic_paired"),
+    "mujoco": ("mujoco_defaults", "mujoco_tuned", "mujoco_paired"),
+    "mujoco_fine": ("mujoco_defaults", "mujoco_fine_tuned", "mujoco_fine_paired"),
+    "mujoco_fine_vs_tuned": ("mujoco_tuned", "mujoco_fine_tuned", "mujoco_fine_vs_tuned"),
+}
+
+
+def tune_controllers_seeds(out: str | Path, seeds: tuple[int, ...] = (0, 1, 2), log=print, **kwargs) -> dict:
+    """:func:`tune_controllers` once per seed (its own training, validation and held-out sets),
+    into ``out/seed<s>/`` (each resumable), and the seeds pooled (:func:`pool_controllers`) into
+    ``out/controllers_seeds.json`` and ``out/controllers_seeds.png``. ``kwargs`` go to
+    :func:`tune_controllers`. Returns the pooled table."""
+    from jaxmobman.plots import controllers_transfer_figure
+
+    check_distinct("seeds", seeds, 0)
+    out = Path(out)
+    results = []
+    for seed in seeds:
+        log(f"##### seed {seed} -> {out / f'seed{seed}'}")
+        results.append(tune_controllers(out / f"seed{seed}", seed=seed, log=log, **kwargs))
+    pooled = pool_controllers(results)
+    _write(out / "controllers_seeds.json", pooled)
+    controllers_transfer_figure(pooled, out / "controllers_seeds.png")
+    return pooled
+
+
+def pool_controllers(results: list[dict]) -> dict:
+    """Several seeds' :func:`tune_controllers` tables pooled, in the same layout (so
+    :func:`format_controllers` and the transfer figure read it), for the controllers every seed
+    ran. Each success cell pools its scenarios over the seeds (the count and its 95 % Wilson
+    interval); its ``loss`` is the mean over seeds, with ``loss_per_seed`` and ``loss_ci95`` (95 %
+    Student t). The paired counts are summed over seeds, and ``<tier>_loss_change`` is the tuned
+    loss minus the defaults', paired by seed (``per_seed``, ``mean``, ``ci95``): the seeds'
+    scenario sets differ, so this interval, not the two losses' side by side, compares the gains.
+    A cell missing from any seed (the fine-tuned one of a run without ``mujoco_iterations``) is
+    left out."""
+    if not results:
+        raise ValueError("results = []: expected at least one tune_controllers table")
+    names = [n for n in results[0]["controllers"] if all(n in r["controllers"] for r in results)]
+    table = {}
+    for name in names:
+        entries = [r["controllers"][name] for r in results]
+        pooled: dict = {"parameters": entries[0]["parameters"]}
+        for tier, (base, other, paired) in POOLED_CELLS.items():
+            if not all(base in e and other in e and paired in e for e in entries):
+                continue
+            for key in (base, other):
+                pooled.setdefault(key, _pool_cell([e[key] for e in entries]))
+            pooled[paired] = {k: sum(e[paired][k] for e in entries) for k in entries[0][paired]}
+            if all("loss" in e[base] and "loss" in e[other] for e in entries):
+                change = [e[other]["loss"] - e[base]["loss"] for e in entries]
+                mean, lo, hi = t_interval(change)
+                pooled[f"{tier}_loss_change"] = {"per_seed": change, "mean": mean, "ci95": [lo, hi]}
+        table[name] = pooled
+    return {
+        "seeds": [r["seed"] for r in results],
+        "n_test": sum(r["n_test"] for r in results),
+        "n_mujoco": sum(r["n_mujoco"] for r in results),
+        "generator": results[0]["generator"],
+        "iterations": results[0]["iterations"],
+        "mujoco_iterations": results[0]["mujoco_iterations"],
+        "controllers": table,
+    }
+
+
+def _pool_cell(cells: list[dict]) -> dict:
+    """One success cell pooled over seeds: the scenarios' count and its Wilson interval; the rates
+    of the other outcomes weighted by each seed's scenarios; the loss averaged over seeds."""
+    n = sum(c["n"] for c in cells)
+    wins = sum(round(c["success_rate"] * c["n"]) for c in cells)
+    cell = {"n": n, "success_rate": wins / n, "success_ci95": list(wilson_interval(wins, n))}
+    for key in ("collision_rate", "tracking_failure_rate"):
+        if all(key in c for c in cells):
+            cell[key] = sum(c[key] * c["n"] for c in cells) / n
+    if all("loss" in c for c in cells):
+        mean, lo, hi = t_interval([c["loss"] for c in cells])
+        cell.update(loss=mean, loss_ci95=[lo, hi], loss_per_seed=[c["loss"] for c in cells])
+    return cell
+
+
+def format_controllers_seeds(pooled: dict) -> str:
+    """The pooled table of :func:`pool_controllers` as text: :func:`format_controllers`, then each
+    loss change paired by seed."""
+    lines = [f"seeds {', '.join(map(str, pooled['seeds']))} pooled; loss: mean over seeds", format_controllers(pooled)]
+    lines.append("tuned minus default loss, paired by seed: mean [95 % t interval] (per seed)")
+    for name, entry in pooled["controllers"].items():
+        for tier in POOLED_CELLS:
+            change = entry.get(f"{tier}_loss_change")
+            if change is not None:
+                per_seed = ", ".join(f"{c:+.4f}" for c in change["per_seed"])
+                lo, hi = change["ci95"]
+                lines.append(f"{name:<12}{tier:<13}{change['mean']:+.4f} [{lo:+.4f}, {hi:+.4f}]  ({per_seed})")
     return "\n".join(lines)
 
 

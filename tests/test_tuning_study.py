@@ -18,10 +18,12 @@ from jaxmobman.tuning_study import (
     _reached,
     check_study,
     format_controllers,
+    format_controllers_seeds,
     format_pareto,
     format_spread,
     format_study,
     gradient_spread,
+    pool_controllers,
     precision_gap,
     run_study,
     summarize_study,
@@ -185,6 +187,10 @@ def _refusal(script: str, *flags: str) -> str:
             ("--mujoco-w-saturation", "nan"),
             ("--mujoco-w-saturation = nan: expected a finite number >= 0",),
         ),
+        ("tune_controllers.py", ("--seeds", "0,1,0"), ("--seeds = (0, 1, 0): expected distinct integers >= 0",)),
+        ("tune_controllers.py", ("--seeds", "0,x"), ("--seeds = '0,x': expected comma-separated integers",)),
+        ("tune_controllers.py", ("--seeds", "0,1", "--seed", "3"), ("expected either --seed or --seeds",)),
+        ("tune_controllers.py", ("--seeds", "0,1", "--pareto"), ("expected a single --seed with --pareto",)),
     ],
 )
 def test_experiment_refuses_bad_flags(script, flags, expected):
@@ -277,6 +283,89 @@ def test_paired_counts_and_the_controllers_table():
     text = format_controllers({"n_test": 5, "n_mujoco": 5, "controllers": {"qp": entry}})
     assert "fine-tuned on C MuJoCo    0.8000" in text and "2.0000 -> 0.5000" in text
     assert "only defaults 0, only fine-tuned 1" in text and "only kinematic-tuned 2, only fine-tuned 3" in text
+
+
+def _controllers_result(seed, n, successes, losses, fine=False):
+    """A :func:`tune_controllers` table of one controller from raw per-scenario successes
+    (``{cell: bool array}``) and losses (``{cell: float}``)."""
+    cells = ["kinematic_defaults", "kinematic_tuned", "mujoco_defaults", "mujoco_tuned"]
+    cells += ["mujoco_fine_tuned"] if fine else []
+    entry = {"parameters": ["W"]}
+    for cell in cells:
+        ok = np.asarray(successes[cell], bool)
+        entry[cell] = {
+            "n": ok.size,
+            "success_rate": float(ok.mean()),
+            "success_ci95": list(wilson_interval(int(ok.sum()), ok.size)),
+            "collision_rate": float((~ok).mean()),
+            "loss": losses[cell],
+        }
+    entry["kinematic_paired"] = _paired(successes["kinematic_defaults"], successes["kinematic_tuned"])
+    entry["mujoco_paired"] = _paired(successes["mujoco_defaults"], successes["mujoco_tuned"])
+    if fine:
+        entry["mujoco_fine_paired"] = _paired(successes["mujoco_defaults"], successes["mujoco_fine_tuned"])
+        entry["mujoco_fine_vs_tuned"] = _paired(successes["mujoco_tuned"], successes["mujoco_fine_tuned"])
+    generator = {"horizon": 60, "layout": "corridor", "aggressiveness": 1.0, "n_obstacles": 8}
+    return {"seed": seed, "n_test": n, "n_mujoco": len(successes["mujoco_defaults"]), "generator": generator,
+            "iterations": 2, "mujoco_iterations": int(fine), "controllers": {"qp": entry}}  # fmt: skip
+
+
+def test_pooling_controllers_over_seeds_matches_the_raw_scenarios():
+    rng = np.random.default_rng(0)
+    cells = ["kinematic_defaults", "kinematic_tuned", "mujoco_defaults", "mujoco_tuned", "mujoco_fine_tuned"]
+    raw = [{c: rng.random(n) < 0.7 for c in cells} for n in (40, 60)]
+    for seed in raw:  # the C MuJoCo cells are each seed's first 10 scenarios
+        for c in cells[2:]:
+            seed[c] = seed[c][:10]
+    losses = [{c: float(rng.random()) for c in cells} for _ in raw]
+    results = [_controllers_result(i, len(r["kinematic_defaults"]), r, x, fine=i == 0) for i, (r, x) in
+               enumerate(zip(raw, losses))]  # fmt: skip
+    pooled = pool_controllers(results)
+    entry = pooled["controllers"]["qp"]
+    assert pooled["seeds"] == [0, 1] and pooled["n_test"] == 100 and pooled["n_mujoco"] == 20
+    for cell in cells[:4]:
+        ok = np.concatenate([r[cell] for r in raw])
+        assert entry[cell]["n"] == ok.size and entry[cell]["success_rate"] == ok.mean()
+        assert entry[cell]["success_ci95"] == list(wilson_interval(int(ok.sum()), ok.size))
+        assert math.isclose(entry[cell]["collision_rate"], (~ok).mean())
+        assert entry[cell]["loss_per_seed"] == [x[cell] for x in losses]
+        assert math.isclose(entry[cell]["loss"], np.mean([x[cell] for x in losses]))
+    for tier in ("kinematic", "mujoco"):
+        a = np.concatenate([r[f"{tier}_defaults"] for r in raw])
+        b = np.concatenate([r[f"{tier}_tuned"] for r in raw])
+        assert entry[f"{tier}_paired"] == _paired(a, b)
+        change = [x[f"{tier}_tuned"] - x[f"{tier}_defaults"] for x in losses]
+        half = stats.t.ppf(0.975, 1) * np.std(change, ddof=1) / math.sqrt(2)
+        assert entry[f"{tier}_loss_change"]["per_seed"] == change
+        assert np.allclose(entry[f"{tier}_loss_change"]["ci95"], [np.mean(change) - half, np.mean(change) + half])
+    # the fine-tuned cell only one seed has is left out, not pooled from that seed alone
+    assert "mujoco_fine_tuned" not in entry and "mujoco_fine_loss_change" not in entry
+    both = pool_controllers([_controllers_result(i, len(r["kinematic_defaults"]), r, x, fine=True) for i, (r, x) in
+                             enumerate(zip(raw, losses))])  # fmt: skip
+    fine = both["controllers"]["qp"]
+    assert fine["mujoco_fine_tuned"]["n"] == 20
+    change = [x["mujoco_fine_tuned"] - x["mujoco_tuned"] for x in losses]  # fine-tuned against kinematic-tuned
+    assert fine["mujoco_fine_vs_tuned_loss_change"]["per_seed"] == change
+    assert fine["mujoco_fine_vs_tuned"] == _paired(*(np.concatenate([r[c] for r in raw]) for c in cells[3:]))
+    text = format_controllers_seeds(both)
+    assert "seeds 0, 1 pooled" in text and "fine-tuned on C MuJoCo" in text and "mujoco_fine" in text
+    with pytest.raises(ValueError, match="expected at least one"):
+        pool_controllers([])
+
+
+@pytest.mark.slow  # about a minute and a half: one controller tuned on two seeds at a tiny size
+def test_tune_controllers_over_seeds_pools_them(tmp_path):
+    args = [sys.executable, str(ROOT / "experiments" / "tune_controllers.py"), "--out", str(tmp_path)]
+    args += ["--controllers", "paper", "--iterations", "2", "--batch-size", "4", "--n-train", "8", "--n-val", "8"]
+    args += ["--n-test", "16", "--n-mujoco", "8", "--horizon", "60", "--validate-every", "1", "--no-progress"]
+    run = subprocess.run([*args, "--seeds", "3,5"], capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    seeds = [json.loads((tmp_path / f"seed{s}" / "controllers.json").read_text()) for s in (3, 5)]
+    assert [r["seed"] for r in seeds] == [3, 5]
+    pooled = json.loads((tmp_path / "controllers_seeds.json").read_text())
+    assert pooled == json.loads(json.dumps(pool_controllers(seeds)))  # what was written is the seeds pooled
+    assert pooled["controllers"]["paper"]["kinematic_defaults"]["n"] == 32
+    assert (tmp_path / "controllers_seeds.png").exists() and "paired by seed" in run.stdout
 
 
 @pytest.mark.slow  # about three minutes: two controllers tuned and evaluated on both tiers at a tiny size
