@@ -490,10 +490,12 @@ def tune_controllers(
 
 
 def format_controllers(result: dict) -> str:
-    """The table of :func:`tune_controllers` as text."""
+    """The table of :func:`tune_controllers` (or :func:`pool_controllers`) as text."""
+    k = len(result.get("seeds", [None]))  # pooled over k seeds: each seed's first n_mujoco / k
+    each = "" if k == 1 else f" over {k} seeds"
+    first = f"the first {result['n_mujoco'] // k}" + ("" if k == 1 else " of each seed's")
     lines = [
-        f"held-out: {result['n_test']} kinematic scenarios, the first {result['n_mujoco']} on C MuJoCo; "
-        f"success [95 % Wilson interval]"
+        f"held-out: {result['n_test']} kinematic scenarios{each}, {first} on C MuJoCo; success [95 % Wilson interval]"
     ]
     lines.append(f"{'controller':<12}{'tier':<11}{'defaults':>28}{'tuned':>28}{'loss defaults -> tuned':>26}")
     for name, e in result["controllers"].items():

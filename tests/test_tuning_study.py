@@ -349,6 +349,7 @@ def test_pooling_controllers_over_seeds_matches_the_raw_scenarios():
     assert fine["mujoco_fine_vs_tuned"] == _paired(*(np.concatenate([r[c] for r in raw]) for c in cells[3:]))
     text = format_controllers_seeds(both)
     assert "seeds 0, 1 pooled" in text and "fine-tuned on C MuJoCo" in text and "mujoco_fine" in text
+    assert "100 kinematic scenarios over 2 seeds, the first 10 of each seed's on C MuJoCo" in text
     with pytest.raises(ValueError, match="expected at least one"):
         pool_controllers([])
 
