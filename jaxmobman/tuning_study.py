@@ -570,7 +570,8 @@ def pool_controllers(results: list[dict]) -> dict:
             if not all(base in e and other in e and paired in e for e in entries):
                 continue
             for key in (base, other):
-                pooled.setdefault(key, _pool_cell([e[key] for e in entries]))
+                if key not in pooled:  # the defaults' and tuned cells serve two comparisons each
+                    pooled[key] = _pool_cell([e[key] for e in entries])
             pooled[paired] = {k: sum(e[paired][k] for e in entries) for k in entries[0][paired]}
             if all("loss" in e[base] and "loss" in e[other] for e in entries):
                 change = [e[other]["loss"] - e[base]["loss"] for e in entries]
