@@ -86,13 +86,17 @@ def as_float_array(owner: str, name: str, value: Any, shape: tuple[int, ...]) ->
         if tuple(value.shape) != shape:
             raise ValueError(f"{owner}.{name}: expected shape {shape}, got {tuple(value.shape)}")
         return value
-    bad = _non_number(value)
-    if bad is not None:
-        raise ValueError(
-            f"{owner}.{name}: expected numbers (shape {shape}), got {type(bad).__name__} {_short(repr(bad))}"
-        )
+    found = _non_number(value)
+    if found is not None:
+        (bad,) = found
+        kind = "null" if bad is None else type(bad).__name__
+        raise ValueError(f"{owner}.{name}: expected numbers (shape {shape}), got {kind} {_short(repr(bad))}")
     try:
         arr = np.asarray(value, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64 (JSON reads 4000 digits as an int)
+        raise ValueError(
+            f"{owner}.{name}: {_huge_integers(value)}: expected values within +-{MAX_MAGNITUDE:g}"
+        ) from None
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{owner}.{name}: expected a float array of shape {shape}, got {_short(repr(value))}") from exc
     if arr.shape != shape:
@@ -127,9 +131,10 @@ def _short(text: Any, limit: int = 120) -> str:
 
 
 def _non_number(value: Any):
-    """The first entry of ``value`` that is not a real number (strings and booleans are not), or None."""
-    if isinstance(value, str | bytes | bool | np.bool_ | complex):
-        return value
+    """The first entry of ``value`` that is not a real number (strings, booleans, null and objects
+    are not), as a one-element tuple, or None when every entry is a number."""
+    if value is None or isinstance(value, str | bytes | bool | np.bool_ | complex | dict):
+        return (value,)
     if isinstance(value, list | tuple):
         for item in value:
             bad = _non_number(item)
@@ -139,8 +144,21 @@ def _non_number(value: Any):
     if isinstance(value, np.ndarray) and not (
         np.issubdtype(value.dtype, np.integer) or np.issubdtype(value.dtype, np.floating)
     ):
-        return value
+        return (value,)
     return None
+
+
+def _huge_integers(value: Any) -> str:
+    """Words for a value holding an integer too large for a float (its digits are not printed:
+    Python refuses to print more than 4300 of them)."""
+    items = value if isinstance(value, list | tuple) else [value]
+    big = next((v for v in items if isinstance(v, int) and abs(v) > 1 << 1000), None)
+    if big is None:
+        return "a value beyond float64"
+    try:
+        return f"an integer of {len(str(abs(big)))} digits"
+    except ValueError:  # beyond the digits Python converts
+        return "an integer of more than 4300 digits"
 
 
 def require(owner: str, name: str, value: Any, ok: bool, expected: str) -> None:
@@ -236,6 +254,29 @@ def atomic_write(path: Path, write) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def set_aside_earlier(folder: Path, names: tuple[str, ...], log=print, label: str | None = None) -> Path | None:
+    """Move the files ``names`` an earlier run left in ``folder`` into ``folder/earlier/<label>/``
+    (``label``: the time, made unique), so that a new run never replaces them silently; ``log``
+    says where they went. Returns that folder, or None when there was nothing to keep."""
+    import time
+
+    folder = Path(folder)
+    present = [n for n in names if (folder / n).exists() or (folder / n).is_symlink()]
+    if not present:
+        return None
+    label = label or time.strftime("%Y%m%d-%H%M%S")
+    target = folder / "earlier" / label
+    k = 1
+    while target.exists():
+        k += 1
+        target = folder / "earlier" / f"{label}-{k}"
+    target.mkdir(parents=True)
+    for name in present:
+        os.replace(folder / name, target / name)
+    log(f"{folder}: kept the earlier run's {', '.join(present)} in {target}")
+    return target
 
 
 def write_json(path: str | Path, obj, indent: int = 2) -> Path:

@@ -17,19 +17,35 @@ def _checked(name: str, convert, ok, expected: str):
     and what was ``expected``."""
 
     def parse(text: str):
+        shown = text if len(text) <= 60 else f"{text[:30]}...({len(text)} characters)"
         try:
             value = convert(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r}: expected {expected}") from None
+            raise argparse.ArgumentTypeError(f"{name} = {shown!r}: expected {expected}") from None
         if not ok(value):
-            raise argparse.ArgumentTypeError(f"{name} = {value}: expected {expected}")
+            shown = str(value) if len(text) <= 60 else shown
+            raise argparse.ArgumentTypeError(f"{name} = {shown}: expected {expected}")
         return value
 
     return parse
 
 
-def _positive_int(name: str):
-    return _checked(name, int, lambda v: v >= 1, "an integer >= 1")
+def _positive_int(name: str, most: int = 2**31 - 1):
+    """An integer in [1, ``most``] (default: what an int32 index holds, as the scenario stream's)."""
+    return _checked(name, int, lambda v: 1 <= v <= most, f"an integer in [1, {most}]")
+
+
+#: Seeds the command line takes: NumPy's legacy generator (which CMA-ES seeds with seed + 1) takes
+#: at most 2**32 - 1.
+MAX_SEED = 2**32 - 2
+
+
+def _seed(name: str = "--seed"):
+    return _checked(name, int, lambda v: 0 <= v <= MAX_SEED, f"an integer in [0, {MAX_SEED}]")
+
+
+def _int_in(name: str, least: int, most: int):
+    return _checked(name, int, lambda v: least <= v <= most, f"an integer in [{least}, {most}]")
 
 
 def _non_negative_float(name: str):
@@ -62,14 +78,36 @@ def _part(text: str) -> tuple[int, int]:
     return index, count
 
 
-def _check_writable(parser: argparse.ArgumentParser, out: str) -> Path:
+def _check_writable(parser: argparse.ArgumentParser, out: str, flag: str = "--out") -> Path:
+    """The output folder ``out``, created and checked writable; the root folder, an empty name
+    and a file are refused (results would be strewn over a folder that is not the run's)."""
+    if not out.strip():
+        parser.error(f"{flag} {out!r}: expected a folder name")
     path = Path(out)
+    if path.resolve() == Path(path.resolve().anchor):
+        parser.error(f"{flag} {out}: the root folder; expected a folder of its own for the results")
+    if path.exists() and not path.is_dir():
+        parser.error(f"{flag} {out}: is a file; expected a folder")
     try:
         path.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
             pass
     except OSError as exc:
-        parser.error(f"--out {out}: cannot write there ({exc.strerror or exc})")
+        parser.error(f"{flag} {out}: cannot write there ({exc.strerror or exc})")
+    return path
+
+
+def _check_output_file(parser: argparse.ArgumentParser, flag: str, name: str) -> Path:
+    """An output file that the command writes at its end, checked before the work: a name, not a
+    folder or a device, in a folder that can be written."""
+    path = Path(name)
+    if not name.strip() or name.endswith(("/", "\\")):
+        parser.error(f"{flag} {name!r}: expected a file name")
+    if path.is_dir():
+        parser.error(f"{flag} {name}: is a folder; expected a file name (e.g. {Path(name) / 'scenarios.npz'})")
+    if path.exists() and not path.is_file():
+        parser.error(f"{flag} {name}: is not a regular file (a device or a pipe); expected a file name")
+    _check_writable(parser, str(path.parent), flag)
     return path
 
 
@@ -131,6 +169,14 @@ def configure_runtime() -> None:
     compile_cache.enable()
 
 
+#: The longest horizon the command line takes (``scenario.MAX_HORIZON``: 10**6 steps, said here
+#: again only so that building the parser imports no JAX; a test checks the two agree).
+MAX_HORIZON = 10**6
+#: The most bytes of joystick set-points one chunk of random scenarios may take; a long horizon
+#: gets a smaller default chunk.
+MAX_CHUNK_SETPOINT_BYTES = 1 << 30
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jaxmobman.plants import TIERS
 
@@ -163,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="number of scenarios (default 4096, or every scenario of --scenarios)",
     )
-    sw.add_argument("--seed", type=int, default=0, help="random seed of the scenario stream (default 0)")
+    sw.add_argument("--seed", type=_seed(), default=0, help="random seed of the scenario stream (default 0)")
     sw.add_argument("--out", required=True, help="output folder")
     sw.add_argument("--scenarios", default=None, help="scenario file (.npz) to run instead of random ones")
     sw.add_argument("--gains", default=None, help="gains.json (as written by `jaxmobman tune`)")
@@ -175,18 +221,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sw.add_argument(
         "--horizon",
-        type=_positive_int("--horizon"),
+        type=_positive_int("--horizon", MAX_HORIZON),
         default=2000,
         help="control steps per random scenario (default 2000 = 20 s at 100 Hz)",
     )
     sw.add_argument(
         "--chunk-size",
-        type=_positive_int("--chunk-size"),
+        type=_positive_int("--chunk-size", 1 << 20),
         default=None,
         help="scenarios per compiled batch (default on CPU: 1024 on the kinematic tier, whatever the horizon, as "
         "a sweep keeps no trajectories; 256 on the dynamics tiers; 8192 per device on a GPU; never more than --n)",
     )
-    sw.add_argument("--obstacles", type=int, default=12, help="obstacle slots per random field (default 12)")
+    sw.add_argument(
+        "--obstacles", type=_int_in("--obstacles", 0, 1024), default=12, help="obstacle slots per random field (12)"
+    )
     sw.add_argument(
         "--layout",
         default="uniform",
@@ -257,8 +305,10 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--n-val", type=_positive_int("--n-val"), default=256, help="validation scenarios (256)")
     tn.add_argument("--n-test", type=_positive_int("--n-test"), default=2048, help="held-out scenarios (2048)")
     tn.add_argument("--batch-size", type=_positive_int("--batch-size"), default=32, help="minibatch (default 32)")
-    tn.add_argument("--horizon", type=_positive_int("--horizon"), default=2000, help="steps per scenario (2000)")
-    tn.add_argument("--seed", type=int, default=0, help="seed of the scenario sets and the optimiser (default 0)")
+    tn.add_argument(
+        "--horizon", type=_positive_int("--horizon", MAX_HORIZON), default=2000, help="steps per scenario (2000)"
+    )
+    tn.add_argument("--seed", type=_seed(), default=0, help="seed of the scenario sets and the optimiser (default 0)")
     tn.add_argument(
         "--parameters",
         default="W,K,alpha_max",
@@ -311,7 +361,12 @@ def build_parser() -> argparse.ArgumentParser:
         "not differentiable): --method cmaes, smoothed or random. Validation and the held-out set use it too",
     )
     tn.add_argument("--gains", default=None, help="gains.json to start from (default: the defaults)")
-    tn.add_argument("--resume", action="store_true", help="continue an interrupted run from DIR/checkpoint.pkl")
+    tn.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run from DIR/checkpoint.npz (without it, an earlier run's files in DIR are "
+        "moved to DIR/earlier/)",
+    )
     tn.add_argument("--no-progress", action="store_true", help="no progress bar")
     _controller_flags(tn)
 
@@ -372,6 +427,15 @@ def build_parser() -> argparse.ArgumentParser:
         "one is made and printed when --host is not a loopback address",
     )
     tp.add_argument("--no-token", action="store_true", help="no token even beyond loopback (not recommended)")
+    tp.add_argument(
+        "--public-name",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a host name others reach this machine by (e.g. robot-lab.local), accepted in the Host header; "
+        "repeatable. Listening on every address (--host 0.0.0.0), this machine's own addresses and host name "
+        "are accepted already",
+    )
     _controller_flags(tp)
     return parser
 
@@ -487,7 +551,10 @@ def _tune(parser, args) -> int:
         f"best validation loss {best['val_loss']:.4g} at iteration {best['iteration']} "
         f"({history['rollouts']:,} training rollouts, {history['skipped_steps']} skipped steps)"
     )
-    results = tuning.held_out(config, out, base=base, problem=problem, n_test=args.n_test)
+    try:
+        results = tuning.held_out(config, out, base=base, problem=problem, n_test=args.n_test)
+    except ValueError as exc:
+        parser.error(str(exc))
     from jaxmobman.metrics import format_summary
 
     print("held-out, tuned gains:")
@@ -502,7 +569,7 @@ def _tune(parser, args) -> int:
 
 
 def _bench(parser, args) -> int:
-    _check_writable(parser, str(Path(args.out).parent))
+    _check_output_file(parser, "--out", args.out)
     from jaxmobman.bench import throughput
 
     argv = ["--out", args.out, "--n", str(args.n), "--horizon", str(args.horizon), "--repeats", str(args.repeats)]
@@ -602,13 +669,20 @@ def _sweep(parser, args) -> int:
         n = args.n or 4096
     out = _check_writable(parser, args.out)
     if args.save_scenarios:
-        _check_writable(parser, str(Path(args.save_scenarios).parent))
+        _check_output_file(parser, "--save-scenarios", args.save_scenarios)
 
     from jaxmobman.closed_loop import default_chunk_size
     from jaxmobman.sweep import SweepConfig, format_summary, run_sweep
 
+    per_scenario = (scenarios.horizon if scenarios is not None else generator.horizon) * 2 * 4  # float32 set-points
+    fits = max(1, MAX_CHUNK_SETPOINT_BYTES // per_scenario)
     if args.chunk_size is None:
-        args.chunk_size = default_chunk_size(n, args.tier)
+        args.chunk_size = min(default_chunk_size(n, args.tier), fits)
+    elif args.chunk_size > fits:
+        parser.error(
+            f"--chunk-size {args.chunk_size}: a chunk's set-points would take "
+            f"{args.chunk_size * per_scenario / 2**30:.3g} GiB at this horizon; expected at most {fits} a chunk"
+        )
     config = SweepConfig(
         n=n,
         seed=args.seed,
@@ -703,7 +777,7 @@ def _teleop(parser, args) -> int:
     from jaxmobman.teleop.server import TeleopServer, serve
 
     try:
-        policy = OriginPolicy(args.host, args.allow_origin)
+        policy = OriginPolicy(args.host, args.allow_origin, args.public_name)
     except ValueError as exc:
         parser.error(str(exc))
     robot = Robot()

@@ -25,7 +25,6 @@ speed; how often it acted is recorded, so the paper's mechanisms are judged with
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -210,23 +209,11 @@ class Gains:
     @classmethod
     def load(cls, path: str | Path) -> Gains:
         """Read a ``gains.json`` file; errors name the file and the offending key."""
+        from jaxmobman.safe_files import read_json
+
         path = Path(path)
-        if path.is_dir():
-            raise ValueError(f"{path}: is a directory, expected a gains.json file")
-        try:
-            size = path.stat().st_size
-        except FileNotFoundError:
-            raise ValueError(f"{path}: gains file not found") from None
-        if size > MAX_GAINS_FILE_BYTES:
-            raise ValueError(f"{path}: {size} bytes; a gains file is a few KB (at most {MAX_GAINS_FILE_BYTES})")
-        try:
-            data = json.loads(path.read_text())
-        except UnicodeDecodeError:
-            raise ValueError(f"{path}: not a text (JSON) file") from None
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON ({_short(exc)})") from None
-        except RecursionError:
-            raise ValueError(f"{path}: JSON nested too deeply; expected an object of gains") from None
+        # NaN and Infinity parse, to be refused by the field they are in.
+        data = read_json(path, MAX_GAINS_FILE_BYTES, what="a gains file (gains.json, a few KB)", allow_constants=True)
         return cls.from_dict(data, source=str(path))
 
     def potential_params(self, joint_barrier: bool = False, arm_manipulability: bool = False) -> PotentialParams:

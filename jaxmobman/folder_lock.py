@@ -32,12 +32,30 @@ def _alive(pid: int) -> bool:
     return True
 
 
+#: A lock file is written right after it is created; one still empty or unreadable after this
+#: many seconds was left by a writer killed in between (or is not a lock), and is taken over.
+UNWRITTEN_LOCK_S = 10.0
+#: The most bytes of a lock file read (a holder's record is about a hundred).
+MAX_LOCK_BYTES = 64 * 1024
+
+
 def read_holder(lock: Path) -> dict:
-    """What a lock file says of its holder ({} if unreadable)."""
+    """What a lock file says of its holder ({} if missing, unreadable or not a JSON object)."""
+    from jaxmobman.safe_files import read_json
+
     try:
-        return json.loads(lock.read_text())
-    except (OSError, ValueError):
+        holder = read_json(lock, MAX_LOCK_BYTES, "a lock file")
+    except ValueError:
         return {}
+    return holder if isinstance(holder, dict) else {}
+
+
+def _age(lock: Path) -> float | None:
+    """Seconds since ``lock`` was last written (None if it is gone)."""
+    try:
+        return max(0.0, time.time() - lock.stat().st_mtime)
+    except OSError:
+        return None
 
 
 def is_live(holder: dict) -> bool:
@@ -72,16 +90,31 @@ def hold(lock: Path, what: dict | None = None, log: Callable[[str], None] = prin
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
+            if lock.is_symlink() or not lock.is_file():
+                raise FolderLockError(f"{lock}: is not a lock file (a folder, link or device); remove it") from None
             holder = read_holder(lock)
             if holder and not is_live(holder):
                 log(f"{lock}: taking over the lock of a writer that is gone ({describe(holder)})")
                 lock.unlink(missing_ok=True)
                 continue
-            if not holder:  # being written right now by another process, or empty: look again
+            if not holder:  # being written right now by another process, or left empty: look again
                 time.sleep(0.05)
                 holder = read_holder(lock)
-                if not holder:
+            if not holder:
+                age = _age(lock)
+                if age is None:  # removed meanwhile: try again
                     continue
+                if age >= UNWRITTEN_LOCK_S:
+                    log(
+                        f"{lock}: taking over a lock file that is empty or unreadable after {age:.0f} s "
+                        "(its writer was stopped before it wrote it)"
+                    )
+                    lock.unlink(missing_ok=True)
+                    continue
+                raise FolderLockError(
+                    f"{lock}: a lock file that is empty or unreadable, written {age:.1f} s ago: another sweep may be "
+                    f"starting here; if none is, remove {lock} (one older than {UNWRITTEN_LOCK_S:g} s is taken over)"
+                ) from None
             raise FolderLockError(
                 f"{lock.parent}: another sweep is writing here ({describe(holder)}); wait for it to finish, "
                 f"or remove {lock} if that process is gone"
@@ -90,7 +123,10 @@ def hold(lock: Path, what: dict | None = None, log: Callable[[str], None] = prin
             f.write(json.dumps(me))
         break
     else:
-        raise FolderLockError(f"{lock}: could not take the lock")
+        raise FolderLockError(
+            f"{lock}: could not take the lock (it was removed and made again three times meanwhile: another "
+            f"writer is starting here); try again, or remove {lock} if no other sweep runs"
+        )
     try:
         yield me
     finally:

@@ -63,6 +63,14 @@ class Scenario:
 # --------------------------------------------------------------------------------------------------
 
 
+#: The longest horizon of a random scenario or a scenario file [control steps]: 10**6 (2.8 h at
+#: 100 Hz). Steps are indexed with int32 in the generator, and a scenario's set-points take
+#: horizon x 8 bytes.
+MAX_HORIZON = 10**6
+#: The most obstacle slots of a scenario file.
+MAX_OBSTACLE_SLOTS = 1024
+
+
 @dataclasses.dataclass(frozen=True)
 class GeneratorConfig:
     """Static parameters of the random scenario generator.
@@ -92,7 +100,11 @@ class GeneratorConfig:
 
     def __post_init__(self):
         checks = {
-            "horizon": (self.horizon, isinstance(self.horizon, int) and self.horizon >= 1, "an integer >= 1"),
+            "horizon": (
+                self.horizon,
+                isinstance(self.horizon, int) and 1 <= self.horizon <= MAX_HORIZON,
+                f"an integer in [1, {MAX_HORIZON}]",
+            ),
             "dt": (self.dt, self.dt > 0, "> 0 [s]"),
             "n_obstacles": (
                 self.n_obstacles,
@@ -434,63 +446,33 @@ def _short(text: object, limit: int = 160) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _read_npz(path: Path, max_n: int | None) -> dict[str, np.ndarray]:
-    """The arrays of an .npz archive, each header checked before its data is read (no pickles,
-    a size limit, at most ``max_n`` rows of the per-scenario arrays)."""
-    import zipfile
-    import zlib
+def _rows(source: str, name: str, shape: tuple, max_n: int | None) -> int | None:
+    """How many rows of ``name`` to read (None: all), its header's other dimensions checked first."""
+    bounds = {"joystick": (1, MAX_HORIZON, "horizon"), "obstacles": (1, MAX_OBSTACLE_SLOTS, "obstacle slots")}
+    if name in bounds and len(shape) >= 2:
+        axis, most, what = bounds[name]
+        if shape[axis] > most:
+            raise ScenarioError(
+                f"{source}: {name} has shape {shape}: a {what} of {shape[axis]}; expected at most {most}"
+            )
+    return max_n if name in PER_SCENARIO else None
 
-    source = str(path)
-    if path.is_dir():
-        raise ScenarioError(f"{source}: is a directory, expected a scenario file (.npz)")
-    if not path.exists():
-        raise ScenarioError(f"{source}: scenario file not found")
-    with open(path, "rb") as f:
-        head = f.read(6)
-    if head == b"\x93NUMPY":
-        raise ScenarioError(
-            f"{source}: a single array (.npy); expected an .npz archive holding joystick, dt, obstacles "
-            "(and optionally obstacle_mask, q0), as save_scenarios writes"
-        )
-    if not head:
-        raise ScenarioError(f"{source}: the file is empty; expected an .npz archive")
-    if not zipfile.is_zipfile(path):
-        raise ScenarioError(f"{source}: not an .npz archive (no zip directory: truncated, or another format)")
-    arrays, total = {}, 0
-    try:
-        with zipfile.ZipFile(path) as archive:
-            for info in archive.infolist():
-                if not info.filename.endswith(".npy"):
-                    continue
-                name = info.filename[:-4]
-                with archive.open(info) as f:
-                    version = np.lib.format.read_magic(f)
-                    if version == (1, 0):
-                        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-                    else:
-                        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-                    if dtype.hasobject:
-                        raise ScenarioError(f"{source}: {name} holds Python objects ({dtype}); pickles are refused")
-                    rows = shape
-                    if max_n is not None and name in PER_SCENARIO and len(shape) >= 1 and not fortran:
-                        rows = (min(shape[0], max_n), *shape[1:])
-                    nbytes = int(np.prod(rows, dtype=np.int64)) * dtype.itemsize
-                    total += nbytes
-                    if total > MAX_FILE_BYTES:
-                        raise ScenarioError(
-                            f"{source}: {name} is {shape} {dtype} by its header: the file's arrays would take "
-                            f"{total / 2**30:.3g} GiB, beyond the {MAX_FILE_BYTES / 2**30:.3g} GiB limit"
-                            + ("" if max_n is None else " (even with --n limiting the rows read)")
-                        )
-                    data = f.read(nbytes)
-                    if len(data) < nbytes:
-                        raise ScenarioError(f"{source}: {name} is truncated ({len(data)} of {nbytes} bytes)")
-                    arrays[name] = np.frombuffer(data, dtype).reshape(rows, order="F" if fortran else "C").copy()
-    except ScenarioError:
-        raise
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
-        raise ScenarioError(f"{source}: not a readable .npz archive ({type(exc).__name__}: {_short(exc)})") from None
-    return arrays
+
+def _read_npz(path: Path, max_n: int | None) -> dict[str, np.ndarray]:
+    """The arrays of an .npz archive (:func:`jaxmobman.safe_files.read_npz`: a regular file, each
+    header checked before its data is read, no pickles, at most :data:`MAX_FILE_BYTES`), at most
+    ``max_n`` rows of the per-scenario arrays."""
+    from jaxmobman.safe_files import read_npz
+
+    source_name = str(path)
+    return read_npz(
+        path,
+        MAX_FILE_BYTES,
+        error=ScenarioError,
+        what="a scenario file (.npz)",
+        rows=lambda name, shape: _rows(source_name, name, shape, max_n),
+        limit_note="" if max_n is None else " (even with --n limiting the rows read)",
+    )
 
 
 def _check_ranges(source: str, arrays: dict) -> None:

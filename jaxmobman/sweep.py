@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from jaxmobman import folder_lock
-from jaxmobman._util import atomic_write, format_rate
+from jaxmobman._util import atomic_write, format_rate, set_aside_earlier
 from jaxmobman.closed_loop import _round_chunk, chunk_runner, iter_chunks, pad_batch, trim
 from jaxmobman.control import Gains
 from jaxmobman.controllers import Controller, check_controller, constraint_names, controller_record
@@ -32,6 +32,7 @@ from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import Metrics, format_summary, rollout_metrics, summarize
 from jaxmobman.plants import HOST_CALLBACK_TIERS, MJX_MAX_PER_DEVICE, make_plant
 from jaxmobman.robot import Robot
+from jaxmobman.safe_files import npz_bytes, read_bounded, read_json, read_npz
 from jaxmobman.scenario import GeneratorConfig, Scenario, draw_program, key_parts, random_scenarios
 
 
@@ -57,6 +58,17 @@ class SweepConfig:
     generator: GeneratorConfig = field(default_factory=GeneratorConfig)
     scenarios_file: str | None = None
     scenarios_digest: str | None = None
+
+    def __post_init__(self):
+        # Scenario indices are int32 in the generator's program; a JAX key takes a 64-bit seed.
+        checks = {
+            "n": (self.n, 1, 2**31 - 1),
+            "seed": (self.seed, -(2**63), 2**63 - 1),
+            "chunk_size": (self.chunk_size, 1, 2**31 - 1),
+        }
+        for name, (value, least, most) in checks.items():
+            if not (isinstance(value, int | np.integer) and not isinstance(value, bool) and least <= value <= most):
+                raise ValueError(f"SweepConfig.{name} = {value!r}: expected an integer in [{least}, {most}]")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -170,23 +182,37 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     run_id = _digest(manifest)
     chunks_dir = out / "chunks"
     manifest_path = chunks_dir / "manifest.json"
-    if resume and not chunks_dir.exists() and (out / "summary.json").exists():
-        try:
-            summary, _ = load_sweep(out)
-        except ValueError:
-            summary = None
-        if summary is not None and summary.get("run_id") == run_id:
+    _check_outputs(out)
+    finished = _finished_run(out)
+    if resume and not chunks_dir.exists() and finished is not None:
+        if finished == run_id:
             log(f"{out}: this sweep is already complete (run {run_id}); nothing to resume")
-            return summary
+            return load_sweep(out)[0]
+        raise ValueError(
+            f"--resume: {out} holds the finished results of a sweep with another configuration (run {finished}, "
+            f"this one {run_id}); rerun without --resume to start over (they are then kept in {out / 'earlier'})"
+        )
     if chunks_dir.exists():
-        previous = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+        previous = _chunks_run(manifest_path, log)
         if not resume and count == 1:
-            shutil.rmtree(chunks_dir)
-        elif previous.get("run_id") != run_id:
+            if previous == run_id:
+                held = len(list(chunks_dir.glob("chunk_*.npz")))
+                if held:
+                    log(f"{out}: discarding {held} chunks of an interrupted run of this sweep (--resume keeps them)")
+                shutil.rmtree(chunks_dir)
+            else:
+                set_aside_earlier(out, ("chunks",), log, label=f"run-{previous or 'unknown'}")
+        elif previous not in (run_id, None):
             raise ValueError(
                 f"--resume: {chunks_dir} holds an interrupted sweep with a different configuration "
-                f"(run {previous.get('run_id')}, this one {run_id}); rerun without --resume to start over"
+                f"(run {previous}, this one {run_id}); rerun without --resume to start over "
+                f"(its chunks are then kept in {out / 'earlier'})"
             )
+    if not resume and count == 1 and finished is not None:
+        if finished == run_id:
+            log(f"{out}: replacing the earlier results of this same sweep (run {run_id}: the same scenarios and gains)")
+        else:
+            set_aside_earlier(out, SWEEP_OUTPUTS, log, label=f"run-{finished}")
     chunks_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(manifest_path, lambda f: f.write(json.dumps({"run_id": run_id, **manifest}, indent=1).encode()))
 
@@ -211,9 +237,9 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
         raise ValueError(
             f"{len(spans)} chunks of {size} for {count} processes: every process needs one (a smaller --chunk-size)"
         )
-    done = {p.name for p in chunks_dir.glob("chunk_*.npz")}
     mine = spans[index::count]
-    todo = [(a, b) for a, b in mine if _chunk_name(a, b) not in done]
+    done = verified_chunks(chunks_dir, mine, run_id, log)
+    todo = [(a, b) for a, b in mine if (a, b) not in done]
     if len(todo) < len(mine):
         log(f"resuming: {len(mine) - len(todo)} of {len(mine)} chunks already done")
 
@@ -232,8 +258,7 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
             t_steady = now
         else:
             steps_steady += (stop - start) * horizon
-        arrays = {**result._asdict(), "run_id": np.asarray(run_id)}
-        atomic_write(chunks_dir / _chunk_name(start, stop), lambda f, a=arrays: np.savez(f, **a))
+        write_chunk(chunks_dir, start, stop, {**result._asdict(), "run_id": np.asarray(run_id)})
         steps_done += (stop - start) * horizon
         if bar is not None:
             rate = steps_steady / (now - t_steady) if steps_steady else steps_done / (now - t0)
@@ -250,7 +275,7 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     if collective:
         from jaxmobman import distributed
 
-        held = {(a, b): _read_chunk(chunks_dir, a, b, run_id) for a, b in mine}
+        held = {span: _read_chunk(done[span] if span in done else _written(chunks_dir, *span), run_id) for span in mine}
         every = distributed.gather_chunks(spans, index, count, held, size)  # every process waits here
         shutil.rmtree(chunks_dir, ignore_errors=True)
         if index != 0:
@@ -258,11 +283,12 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
             return None
         parts = [every[s] for s in spans]
     else:
-        missing = [s for s in spans if not (chunks_dir / _chunk_name(*s)).exists()]
+        present = verified_chunks(chunks_dir, spans, run_id, log)
+        missing = [s for s in spans if s not in present]
         if missing:
             log(f"part {index}/{count} done; {len(missing)} of {len(spans)} chunks still to come from the other parts")
             return None
-        parts = [_read_chunk(chunks_dir, a, b, run_id) for a, b in spans]
+        parts = [_read_chunk(present[s], run_id) for s in spans]
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in Metrics._fields}
     summary = summarize(metrics, constraint_names(controller))
     summary.update(
@@ -289,7 +315,7 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     # metrics.npz first, summary.json last: the summary commits the pair, and both carry the run id
     # (load_sweep refuses a pair from two runs, as a kill between the two renames would leave).
     arrays = {"scenario": np.arange(config.n), "run_id": np.asarray(run_id), **metrics}
-    atomic_write(out / "metrics.npz", lambda f: np.savez(f, **arrays))
+    atomic_write(out / "metrics.npz", lambda f: f.write(npz_bytes(arrays)))
     atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     if count == 1:
         shutil.rmtree(chunks_dir)
@@ -325,15 +351,127 @@ def _slice_drawer(config: SweepConfig, robot: Robot, per: int, devices: list) ->
     return draw, jax.eval_shape(program, data, np.int32(0), robot)
 
 
-def _read_chunk(chunks_dir: Path, start: int, stop: int, run_id: str) -> dict:
-    """A finished chunk's metrics, checked to be of run ``run_id``."""
-    path = chunks_dir / _chunk_name(start, stop)
-    chunk = dict(np.load(path))
+#: The most bytes of arrays a chunk or a sweep's metrics.npz may hold when read back.
+MAX_RESULT_BYTES = 4 << 30
+
+
+def _chunk_prefix(start: int, stop: int) -> str:
+    return f"chunk_{start:09d}_{stop:09d}"
+
+
+def write_chunk(chunks_dir: Path, start: int, stop: int, arrays: dict) -> Path:
+    """Write a finished chunk atomically as ``chunk_<start>_<stop>.<digest>.npz``, the digest
+    (16 hex digits of SHA-256) of the file's own bytes, so a truncated, garbled or edited chunk is
+    told from a whole one when it is read back (one file, one rename: no manifest to keep in step
+    with it, which parts of a sweep writing into one folder at once would race on)."""
+    data = npz_bytes(arrays)
+    path = chunks_dir / f"{_chunk_prefix(start, stop)}.{hashlib.sha256(data).hexdigest()[:16]}.npz"
+    atomic_write(path, lambda f: f.write(data))
+    return path
+
+
+def _written(chunks_dir: Path, start: int, stop: int) -> Path:
+    found = sorted(chunks_dir.glob(f"{_chunk_prefix(start, stop)}.*.npz"))
+    if not found:
+        raise ValueError(f"{chunks_dir}: the chunk {_chunk_prefix(start, stop)} this process wrote is gone")
+    return found[-1]
+
+
+def _chunk_problem(path: Path, run_id: str) -> str | None:
+    """Why the chunk file ``path`` cannot be used for run ``run_id``, or None when it can."""
+    parts = path.name.split(".")
+    if len(parts) != 3 or len(parts[1]) != 16:
+        return "no digest in its name (written by an earlier version, or not by jaxmobman)"
+    try:
+        data = read_bounded(path, MAX_RESULT_BYTES, "a sweep chunk")
+    except ValueError as exc:
+        return str(exc)
+    if hashlib.sha256(data).hexdigest()[:16] != parts[1]:
+        return "its bytes do not match the digest in its name (truncated, garbled or edited)"
+    try:
+        chunk = read_npz(path, MAX_RESULT_BYTES, what="a sweep chunk")
+    except ValueError as exc:
+        return str(exc)
     if str(chunk.get("run_id", "")) != run_id:
-        raise ValueError(
-            f"{path} belongs to run {chunk.get('run_id')}, not {run_id}; rerun without --resume to start over"
-        )
+        return f"it belongs to run {str(chunk.get('run_id'))[:40]}, not {run_id}"
+    missing = [k for k in Metrics._fields if k not in chunk]
+    if missing:
+        return f"it lacks the metrics {missing}"
+    return None
+
+
+def verified_chunks(chunks_dir: Path, spans: list[tuple[int, int]], run_id: str, log=print) -> dict:
+    """``{(start, stop): path}`` of the chunks of ``spans`` present in ``chunks_dir`` and whole:
+    each file's digest checked against its bytes, its run id against ``run_id``. A bad chunk is
+    removed with a warning (``log``), so that it is computed again."""
+    good = {}
+    for start, stop in spans:
+        for path in sorted(chunks_dir.glob(f"{_chunk_prefix(start, stop)}*.npz")):
+            problem = _chunk_problem(path, run_id)
+            if problem is None and (start, stop) not in good:
+                good[(start, stop)] = path
+                continue
+            if problem is not None:
+                log(f"warning: {path}: {problem}; computing this chunk again")
+                path.unlink(missing_ok=True)
+    return good
+
+
+def _read_chunk(path: Path, run_id: str) -> dict:
+    """A verified chunk's metrics (checked again to be of run ``run_id``)."""
+    problem = _chunk_problem(path, run_id)
+    if problem is not None:
+        raise ValueError(f"{path}: {problem}; rerun with --resume to compute it again")
+    chunk = read_npz(path, MAX_RESULT_BYTES, what="a sweep chunk")
     return {k: chunk[k] for k in Metrics._fields}
+
+
+#: The files a finished sweep leaves in its folder (a new run of another configuration keeps an
+#: earlier run's in ``earlier/run-<id>/``).
+SWEEP_OUTPUTS = ("summary.json", "metrics.npz")
+
+
+def _check_outputs(out: Path) -> None:
+    """Refuse, before any work, a folder whose result paths are not what a sweep writes there."""
+    for name, directory in (("summary.json", False), ("metrics.npz", False), ("chunks", True)):
+        path = out / name
+        if not (path.exists() or path.is_symlink()):
+            continue
+        if path.is_symlink() or path.is_dir() != directory or not (path.is_dir() or path.is_file()):
+            expected = "a folder" if directory else "a regular file"
+            raise ValueError(f"{path}: is in the way of the sweep's results (expected {expected} or nothing there)")
+
+
+def _finished_run(out: Path) -> str | None:
+    """The run id of the finished sweep in ``out`` (``"unreadable"`` when its files cannot be read),
+    or None when there is none."""
+    if not (out / "summary.json").exists():
+        return None
+    try:
+        summary = read_json(out / "summary.json", MAX_SUMMARY_BYTES, "a sweep summary", allow_constants=True)
+    except ValueError:
+        return "unreadable"
+    run = summary.get("run_id") if isinstance(summary, dict) else None
+    return run if isinstance(run, str) else "unreadable"
+
+
+def _chunks_run(manifest_path: Path, log) -> str | None:
+    """The run id the chunks' manifest names, or None (with a warning) when it is missing or
+    unreadable: each chunk is then judged by the run id it holds."""
+    if not manifest_path.exists():
+        return None
+    try:
+        manifest = read_json(manifest_path, MAX_SUMMARY_BYTES, "a sweep's chunk manifest")
+        if not (isinstance(manifest, dict) and isinstance(manifest.get("run_id"), str)):
+            raise ValueError(f"{manifest_path}: no run_id in it")
+    except ValueError as exc:
+        log(f"warning: {exc}; each chunk is judged by the run id it holds")
+        return None
+    return manifest["run_id"]
+
+
+#: The most bytes of a summary.json or chunk manifest read back.
+MAX_SUMMARY_BYTES = 64 << 20
 
 
 def finished_or_run(
@@ -346,6 +484,7 @@ def finished_or_run(
     """The summary of the sweep folder ``out``: read when it holds a finished sweep of ``config.n``
     scenarios, else run (resuming its chunks). Studies made of many sweeps resume cell by cell."""
     summary_path = Path(out) / "summary.json"
+    resume = True
     if summary_path.exists() and (Path(out) / "metrics.npz").exists():
         try:
             summary, _ = load_sweep(out)
@@ -353,13 +492,10 @@ def finished_or_run(
             summary = {}
         if summary.get("n") == config.n:
             return summary
+        resume = False  # another configuration's results: the plain run keeps them in earlier/
     return run_sweep(
-        config, out, gains=gains, progress=progress, resume=True, log=lambda s: None, controller=controller
+        config, out, gains=gains, progress=progress, resume=resume, log=lambda s: None, controller=controller
     )
-
-
-def _chunk_name(start: int, stop: int) -> str:
-    return f"chunk_{start:09d}_{stop:09d}.npz"
 
 
 def _progress(total: int, initial: int, enabled: bool):
@@ -379,9 +515,10 @@ def _version() -> str:
 def load_sweep(path: str | Path) -> tuple[dict, dict]:
     """Read a sweep folder: ``(summary, metrics)`` with metrics as NumPy arrays (one row each)."""
     path = Path(path)
-    summary = json.loads((path / "summary.json").read_text())
-    with np.load(path / "metrics.npz") as data:
-        metrics = {k: data[k] for k in data.files}
+    summary = read_json(path / "summary.json", MAX_SUMMARY_BYTES, "a sweep summary", allow_constants=True)
+    if not isinstance(summary, dict):
+        raise ValueError(f"{path / 'summary.json'}: expected a JSON object, got {type(summary).__name__}")
+    metrics = read_npz(path / "metrics.npz", MAX_RESULT_BYTES, what="a sweep's metrics.npz")
     ids = summary.get("run_id"), str(metrics.pop("run_id", ""))
     if ids[0] is not None and ids[1] and ids[0] != ids[1]:
         raise ValueError(

@@ -61,7 +61,6 @@ import contextlib
 import dataclasses
 import functools
 import math
-import pickle
 import time
 import warnings
 from collections.abc import Callable
@@ -74,7 +73,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxmobman._util import atomic_write, cotangent_fences, ordered_mean, ordered_sum, safe_norm, write_json
+from jaxmobman import tuning_checkpoint
+from jaxmobman._util import cotangent_fences, ordered_mean, ordered_sum, safe_norm, set_aside_earlier, write_json
 from jaxmobman.closed_loop import Trajectory, _rollout, compile_on_devices, map_chunks
 from jaxmobman.control import Gains
 from jaxmobman.controllers import constraint_names, controller_record
@@ -819,6 +819,20 @@ def held_out_set(seed: int, n_train: int, n_val: int, n_test: int, generator: Ge
     return consecutive_sets(seed, (n_test,), generator, robot, start=n_train + n_val)[0]
 
 
+#: The files a tuning run writes in its folder (a new run keeps an earlier run's in ``earlier/``).
+TUNING_OUTPUTS = (
+    tuning_checkpoint.CHECKPOINT,
+    tuning_checkpoint.LEGACY_CHECKPOINT,
+    "gains.json",
+    "history.json",
+    "summary.json",
+    "summary_defaults.json",
+)
+#: Parts of a method's loop state that the checkpoint does not store: they are rebuilt on resume
+#: (the CMA-ES object, by replaying its generations' losses).
+REBUILT_LOOP_PARTS = ("es",)
+
+
 def tune(
     config: TuneConfig,
     out: str | Path,
@@ -835,9 +849,11 @@ def tune(
 
     The best gains are those of the lowest validation loss (exact rollouts, surrogate loss); the
     exact metrics of each validation are in the history. At every validation the whole state of
-    the run (parameters, optimiser or CMA-ES state, random generator, history) is written
-    atomically to ``out/checkpoint.pkl``; ``resume=True`` continues from it, so an interrupted
-    run ends as if it had not been interrupted. Returns the final history record.
+    the run (parameters, optimiser state, CMA-ES losses, random generator, history) is written
+    atomically to ``out/checkpoint.npz``, as data (:mod:`jaxmobman.tuning_checkpoint`; no pickle);
+    ``resume=True`` continues from it, so an interrupted run ends as if it had not been
+    interrupted. Without ``resume``, an earlier run's files in ``out`` are moved to
+    ``out/earlier/<time>/`` (said in ``log``), never overwritten. Returns the final history record.
     """
     robot = Robot() if robot is None else robot
     base = Gains() if base is None else base
@@ -849,6 +865,14 @@ def tune(
         )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    checkpoint = out / tuning_checkpoint.CHECKPOINT
+    resumed = None  # read and checked before any work
+    if not resume:
+        set_aside_earlier(out, TUNING_OUTPUTS, log)
+    else:
+        tuning_checkpoint.refuse_legacy(out)
+        if checkpoint.exists() or checkpoint.is_symlink():
+            resumed = _read_checkpoint(checkpoint, config, problem)
     if train is None or val is None:
         train, val = scenario_sets(config, robot)
     theta = gains_to_theta(base, config.parameters)
@@ -876,23 +900,11 @@ def tune(
     }
     state = {"rollouts": 0, "best_loss": math.inf, "stale": 0, "elapsed": 0.0, "t0": time.perf_counter()}
     loop: dict[str, Any] = {"it": 0}  # the method's own state, filled in by its loop
-    checkpoint = out / "checkpoint.pkl"
-    if resume and checkpoint.exists():
-        with open(checkpoint, "rb") as f:
-            saved = pickle.load(f)
-        same_config = _same_settings(saved["config"], config.to_dict(), TuneConfig().to_dict())
-        same_loss = _same_settings(
-            saved["loss_config"], dataclasses.asdict(problem.loss), dataclasses.asdict(LossConfig())
-        )
-        same_tier = saved.get("tier", "kinematic") == problem.tier
-        if not (same_config and same_loss and same_tier):
-            raise ValueError(
-                f"--resume: {checkpoint} belongs to a tuning run with another configuration; "
-                "rerun without --resume to start over"
-            )
-        rng, history, loop = saved["rng"], saved["history"], saved["loop"]
-        state.update(saved["state"], t0=time.perf_counter())
+    if resumed is not None:
+        rng, history, loop, saved_state = resumed
+        state.update(saved_state, t0=time.perf_counter())
         log(f"resuming {config.method} tuning at iteration {loop['it']} of {config.iterations}")
+    meta = {"config": config.to_dict(), "loss_config": dataclasses.asdict(problem.loss), "tier": problem.tier}
 
     def validate(iteration: int, theta_now: dict, train_loss: float | None, adjust=None) -> bool:
         """Validate ``theta_now``, record it and checkpoint the run; ``adjust(improved)`` may
@@ -925,19 +937,14 @@ def tune(
             adjust(improved)
         _write_json(out / "history.json", history)
         loop["it"] = iteration
+        save_checkpoint()
+        return config.patience > 0 and state["stale"] >= config.patience
+
+    def save_checkpoint() -> None:
         saved_state = dict(state, elapsed=state["elapsed"] + time.perf_counter() - state["t0"])
         saved_state.pop("t0")
-        snapshot = {
-            "config": config.to_dict(),
-            "loss_config": dataclasses.asdict(problem.loss),
-            "tier": problem.tier,
-            "rng": rng,
-            "history": history,
-            "state": saved_state,
-            "loop": jax.device_get(loop),
-        }
-        atomic_write(checkpoint, lambda f: pickle.dump(snapshot, f))
-        return config.patience > 0 and state["stale"] >= config.patience
+        snapshot = {**meta, "rng": tuning_checkpoint.generator_state(rng), "history": history, "state": saved_state}
+        tuning_checkpoint.save(checkpoint, snapshot, {k: v for k, v in loop.items() if k not in REBUILT_LOOP_PARTS})
 
     if history["status"] in ("done", "stopped early"):
         return history
@@ -954,13 +961,56 @@ def tune(
     history["status"] = "stopped early" if stopped_early else "done"
     history["rollouts"] = state["rollouts"]
     _write_json(out / "history.json", history)
-    atomic_write(checkpoint, lambda f: pickle.dump({**pickle.loads(checkpoint.read_bytes()), "history": history}, f))
+    save_checkpoint()
     return history
+
+
+def _read_checkpoint(checkpoint: Path, config: TuneConfig, problem: Problem) -> tuple:
+    """``(rng, history, loop, state)`` of a checkpoint of this very run, checked.
+
+    Raises:
+      ValueError: the checkpoint is of another configuration.
+      tuning_checkpoint.CheckpointError: it is not a complete checkpoint (named, with why).
+    """
+    saved, loop = tuning_checkpoint.load(checkpoint)
+    same_config = _same_settings(saved.get("config", {}), config.to_dict(), TuneConfig().to_dict())
+    same_loss = _same_settings(
+        saved.get("loss_config", {}), dataclasses.asdict(problem.loss), dataclasses.asdict(LossConfig())
+    )
+    same_tier = saved.get("tier", "kinematic") == problem.tier
+    if not (same_config and same_loss and same_tier):
+        raise ValueError(
+            f"--resume: {checkpoint} belongs to a tuning run with another configuration; "
+            "rerun without --resume to start over (the earlier run is then kept in earlier/)"
+        )
+    rng = tuning_checkpoint.generator_from_state(saved.get("rng"), str(checkpoint))
+    history, state = saved.get("history"), saved.get("state")
+    numbers = {"rollouts", "best_loss", "stale", "elapsed"}
+    problems = [
+        (not isinstance(history, dict) or not isinstance(history.get("records"), list), "history"),
+        (type(loop.get("it")) is not int or not 0 <= loop["it"] <= config.iterations, "loop.it"),
+        (
+            not isinstance(state, dict)
+            or set(state) != numbers
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in state.values()),
+            "state",
+        ),
+    ]
+    bad = [name for wrong, name in problems if wrong]
+    if bad:
+        raise tuning_checkpoint.CheckpointError(f"{checkpoint}: not a complete tuning checkpoint (bad {bad[0]})")
+    return rng, history, loop, state
 
 
 def _same_settings(saved: dict, now: dict, defaults: dict) -> bool:
     """Whether a checkpoint's settings are the run's: a setting the checkpoint lacks (added to
-    the code since) counts as its default value, so such runs still resume."""
+    the code since) counts as its default value, so such runs still resume. Compared as JSON (the
+    checkpoint's form: tuples are lists there)."""
+    import json
+
+    now, defaults = json.loads(json.dumps(now)), json.loads(json.dumps(defaults))
+    if not isinstance(saved, dict):
+        return False
     return all(saved.get(k, defaults.get(k)) == now.get(k, defaults.get(k)) for k in set(saved) | set(now))
 
 
@@ -1145,6 +1195,7 @@ def _grad_steps(config, problem, robot, base, theta, train, rng, state, history,
         end_value=0.05 * config.learning_rate,
     )
     optimizer = optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule))
+    tuning_checkpoint.restore(loop, {"theta": theta, "best_theta": theta, "opt_state": optimizer.init(theta)})
     theta = loop.get("theta", theta)
     opt_state = loop.get("opt_state") or optimizer.init(theta)
 
@@ -1216,17 +1267,29 @@ def _cmaes_steps(config, problem, robot, base, theta, train, rng, state, history
     import cma
 
     es = loop.get("es")
+    generations = loop.setdefault("cmaes_losses", [])  # each generation's losses: the state, replayable
     if es is None:
+        # cma draws from NumPy's global generator, which its seed option seeds here: replaying the
+        # recorded generations' losses rebuilds the state (and that generator's) exactly.
         options = {"popsize": config.popsize, "seed": config.seed + 1, "verbose": -9, "maxiter": 10**9}
         es = cma.CMAEvolutionStrategy(flatten_theta(theta, config.parameters), config.sigma0, options)
+        for losses in generations:
+            es.tell(es.ask(), list(losses))
+        saved_mean = loop.get("cmaes_mean")
+        if saved_mean is not None and np.asarray(es.mean).tolist() != saved_mean:
+            raise tuning_checkpoint.CheckpointError(
+                f"--resume: replaying {len(generations)} CMA-ES generations did not give the saved mean "
+                "(another cma version?); rerun without --resume to start over"
+            )
     for it in range(loop["it"] + 1, config.iterations + 1):
         xs = es.ask()
         losses = _evaluate_population(config, problem, robot, base, theta, xs, train, rng, state)
         es.tell(xs, losses.tolist())
+        generations.append(losses.tolist())
         mean = unflatten_theta(np.asarray(es.mean), theta, config.parameters)
         _tick(bar, np.min(losses))
         if _validates(config, it):
-            loop.update(es=es)
+            loop.update(es=es, cmaes_mean=np.asarray(es.mean).tolist())
             if validate(it, mean, float(np.mean(losses))):
                 return True
     return False
@@ -1234,6 +1297,7 @@ def _cmaes_steps(config, problem, robot, base, theta, train, rng, state, history
 
 def _random_steps(config, problem, robot, base, theta, train, rng, state, history, validate, bar, loop) -> bool:
     x0 = flatten_theta(theta, config.parameters)
+    tuning_checkpoint.restore(loop, {"best_x": x0})
     best_x, best_loss = loop.get("best_x", x0), loop.get("best_loss", math.inf)
     for it in range(loop["it"] + 1, config.iterations + 1):
         xs = [x0 + rng.uniform(-1, 1, x0.shape) * 3.0 * config.sigma0 for _ in range(config.popsize)]
@@ -1266,7 +1330,9 @@ def _smoothed_steps(config, problem, robot, base, theta, train, rng, state, hist
     :data:`SMOOTHING`; variance reduced by antithetic pairs and by scoring every candidate on the
     same minibatch. ``popsize`` candidates (``popsize // 2`` pairs, at least one) per step."""
     optimizer = optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(config.learning_rate))
-    x = loop.get("x", flatten_theta(theta, config.parameters))
+    x0 = flatten_theta(theta, config.parameters)
+    tuning_checkpoint.restore(loop, {"x": x0, "opt_state": optimizer.init(jnp.asarray(x0, jnp.float32))})
+    x = loop.get("x", x0)
     opt_state = loop.get("opt_state") or optimizer.init(jnp.asarray(x, jnp.float32))
     pairs = max(1, config.popsize // 2)
     for it in range(loop["it"] + 1, config.iterations + 1):

@@ -23,7 +23,6 @@ The aggregate, per parameter set, budget and method (``study.json``):
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -37,6 +36,7 @@ from jaxmobman.control import Gains
 from jaxmobman.controllers import CONTROLLERS, make_controller
 from jaxmobman.metrics import wilson_interval
 from jaxmobman.robot import Robot
+from jaxmobman.safe_files import read_json
 from jaxmobman.scenario import GeneratorConfig
 from jaxmobman.tuning import (
     DEFAULT_PARAMETERS,
@@ -103,7 +103,8 @@ def _curves(folder: Path, histories: dict, problem: Problem, robot: Robot, test)
     """Every method's :func:`held_out_curve`, read back from ``folder/held_out_curves.json`` for
     the methods whose history has not changed since it was written."""
     path = folder / "held_out_curves.json"
-    saved = json.loads(path.read_text()) if path.exists() else {}
+    saved = read_json(path, 256 << 20, "a study's held-out curves", allow_constants=True) if path.exists() else {}
+    saved = saved if isinstance(saved, dict) else {}
     curves = {}
     for method, history in histories.items():
         # What identifies the run's gains: a rerun on the same budget has the same rollouts.
@@ -412,7 +413,7 @@ def tune_controllers(
 
     ``parameters``: tuned fields, or ``"all"`` (each controller's own :func:`all_parameters`).
     Each controller's run goes to ``out/<name>/`` (resumable: gains.json, history.json,
-    checkpoint.pkl, then transfer.json); writes ``out/controllers.json`` and
+    checkpoint.npz, then transfer.json); writes ``out/controllers.json`` and
     ``out/controllers.png``. Returns the table.
 
     ``mujoco_iterations`` > 0 also tunes through the dynamics tier: CMA-ES on C MuJoCo rollouts

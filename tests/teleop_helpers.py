@@ -58,3 +58,22 @@ class RunningServer(RunningApp):
     def __enter__(self):
         self.server.warm_up()
         return super().__enter__()
+
+
+class StartedServer(RunningServer):
+    """A TeleopServer started as ``jaxmobman teleop`` starts it (:func:`jaxmobman.teleop.server.start`:
+    its timeouts, any host, port 0 for a free one), in a thread with its own event loop."""
+
+    def __init__(self, server: TeleopServer, host: str = "127.0.0.1", port: int = 0, **options):
+        super().__init__(server)
+        self.host, self.port, self.options = host, port, options
+
+    def _run(self):
+        from jaxmobman.teleop.server import start
+
+        self.loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(self.loop)
+        self.runner, self.port = self.loop.run_until_complete(start(self.server, self.host, self.port, **self.options))
+        self.url = f"http://127.0.0.1:{self.port}"
+        self._ready.set()
+        self.loop.run_forever()

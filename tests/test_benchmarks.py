@@ -140,3 +140,24 @@ def test_a_gradient_cut_changes_the_gradient_not_the_loss():
     assert r["loss_relative_change"] < 1e-5  # the values are the same, to rounding
     assert np.isfinite(r["speedup_mean"]) and r["speedup_mean"] > 0 and r["over_forward"] > 0
     assert record["gradient"]["over_forward"] > 0 and record["forward"]["s"] > 0
+
+
+def test_the_hostile_probe_table_reads_its_records_by_case_and_hides_scratch_paths():
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from benchmarks import hostile_probe
+
+    before = {
+        "a case": {"outcome": "traceback", "last_line": "KeyError: 'x' in /tmp/tmpab12/case03/run", "peak_mb": 900}
+    }
+    after = {"a case": {"outcome": "exit 2", "last_line": "jaxmobman: error: /tmp/tmpcd/case03/run: refused"}}
+    lines = hostile_probe.table(before, after).splitlines()
+    assert lines[0] == "| case | before | after |" and len(lines) == 3
+    assert (
+        lines[2]
+        == "| a case | traceback: KeyError: 'x' in run (peak_mb=900) | exit 2: jaxmobman: error: run: refused |"
+    )
+    # The committed records hold every case of both runs.
+    records = ROOT / "docs" / "records" / "hardening"
+    cases = [json.loads((records / f"probe_{side}.json").read_text())["cases"] for side in ("before", "after")]
+    assert list(cases[0]) == list(cases[1]) and len(cases[0]) >= 28

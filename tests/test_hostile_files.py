@@ -154,7 +154,7 @@ GAINS = {
     "boolean": (lambda p: p.write_text(json.dumps(_gains_with(alpha_max=True))), "got bool True"),
     "deep JSON": (lambda p: p.write_text("[" * 200_000 + "]" * 200_000), "nested too deeply"),
     "directory": (lambda p: p.mkdir(), "is a directory"),
-    "50 MB": (lambda p: p.write_text(json.dumps({"x" * 50_000_000: 1})), "a gains file is a few KB"),
+    "50 MB": (lambda p: p.write_text(json.dumps({"x" * 50_000_000: 1})), "more than 1,048,576 bytes"),
     "not JSON": (lambda p: p.write_bytes(b"\xff\xfe\x00garbage"), "not a text (JSON) file"),
 }
 

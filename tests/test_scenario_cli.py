@@ -137,9 +137,9 @@ def test_cli_sweep_replays_a_scenario_file_and_saves_scenarios(tmp_path):
 @pytest.mark.parametrize(
     "argv, match",
     [
-        (["sweep", "--n", "0", "--out", "X"], "--n = 0: expected an integer >= 1"),
+        (["sweep", "--n", "0", "--out", "X"], r"--n = 0: expected an integer in \[1, 2147483647\]"),
         (["sweep", "--n", "4", "--out", "/proc/forbidden/x"], "--out /proc/forbidden/x: cannot write there"),
-        (["sweep", "--n", "4", "--out", "X", "--gains", "missing.json"], "gains file not found"),
+        (["sweep", "--n", "4", "--out", "X", "--gains", "missing.json"], "not found; expected a gains file"),
         (["sweep", "--n", "4", "--out", "X", "--tier", "bullet"], "invalid choice: bullet"),
         (["sweep", "--n", "4", "--out", "X", "--aggressiveness", "2"], r"aggressiveness = 2\.0: expected in \[0, 1\]"),
         (["sweep", "--n", "4", "--out", "X", "--obstacle-fill", "-0.1"], r"--obstacle-fill = -0\.1: expected in \["),

@@ -2,7 +2,6 @@
 
 import dataclasses
 import json
-import pickle
 
 import jax
 import jax.numpy as jnp
@@ -12,8 +11,10 @@ from jax.test_util import check_grads
 
 import jaxmobman as jm
 from jaxmobman import tuning as tu
+from jaxmobman import tuning_checkpoint
 from jaxmobman.cli import main
 from jaxmobman.plots import tuning_curves_figure
+from jaxmobman.safe_files import npz_bytes, read_npz
 from jaxmobman.scenario import GeneratorConfig, Scenario
 
 EXACT = tu.Problem()  # exact arbitration derivative (the default)
@@ -367,6 +368,15 @@ def test_clipped_mean_bounds_every_scenario_against_the_raw_gradients():
     assert all(np.all(v == 0) for v in tu.clipped_mean(zero, 0.5)[0].values())
 
 
+def edit_checkpoint(path, edit) -> None:
+    """Change the JSON document of a tuning checkpoint in place (``edit(document)``)."""
+    arrays = read_npz(path, 1 << 28)
+    document = json.loads(arrays["checkpoint.json"].tobytes())
+    edit(document)
+    arrays["checkpoint.json"] = np.frombuffer(json.dumps(document).encode(), np.uint8)
+    path.write_bytes(npz_bytes(arrays))
+
+
 def _small_config(**changes) -> tu.TuneConfig:
     """The tuning tests' sizes (those of the CLI test above, so programs are compiled once)."""
     sizes = dict(iterations=6, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=2, popsize=4)
@@ -381,7 +391,9 @@ def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
     losses = [r["val_loss"] for r in history["records"]]
     worse = sum(loss >= min(losses[:i]) for i, loss in enumerate(losses) if i > 0)
     assert worse >= 1, losses
-    loop = pickle.loads((tmp_path / "checkpoint.pkl").read_bytes())["loop"]
+    _, loop = tuning_checkpoint.load(tmp_path / "checkpoint.npz")
+    theta = tu.gains_to_theta(jm.Gains(), config.parameters)
+    tuning_checkpoint.restore(loop, {"theta": theta})
     assert loop["step_scale"] == 0.5**worse
     best = tu.gains_to_theta(tu.Gains.load(tmp_path / "gains.json"), config.parameters)
     if losses[-1] >= min(losses[:-1]):  # the run ended on a worse validation: it is back at the best
@@ -397,6 +409,7 @@ def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
         ("grad", False, 0.5, 0.0),
         ("grad", False, 0.0, 0.9),
         ("smoothed", False, 0.0, 0.0),
+        ("random", False, 0.0, 0.0),
         pytest.param("cmaes", False, 0.0, 0.0, marks=pytest.mark.slow),
     ],
 )
@@ -435,9 +448,7 @@ def test_interrupted_tuning_resumes_to_the_uninterrupted_result(
     with pytest.raises(ValueError, match="another configuration"):
         tu.tune(dataclasses.replace(config, seed=1), tmp_path / "parts", progress=False, resume=True)
     # A checkpoint written before a setting existed resumes, the setting taking its default.
-    saved = pickle.loads((tmp_path / "parts" / "checkpoint.pkl").read_bytes())
-    saved["loss_config"].pop("w_tolerance")
-    (tmp_path / "parts" / "checkpoint.pkl").write_bytes(pickle.dumps(saved))
+    edit_checkpoint(tmp_path / "parts" / "checkpoint.npz", lambda doc: doc["loss_config"].pop("w_tolerance"))
     again = tu.tune(config, tmp_path / "parts", progress=False, resume=True)
     assert again["records"] == resumed["records"]
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import functools
 import hmac
 import itertools
 import secrets
@@ -114,6 +115,7 @@ class TeleopServer:
         self.periods: dict[int, collections.deque] = {}
         self._ids = itertools.count(1)
         self._recordings = itertools.count(1)
+        self.recording_now: set[int] = set()  # sessions recording now (they count against the limit)
         self.refused = 0
         self.max_frames_per_s, self.frame_burst = max_frames_per_s, frame_burst
         self.flood_drops = 10 * frame_burst  # dropped frames after which a connection is closed
@@ -136,7 +138,9 @@ class TeleopServer:
         @web.middleware
         async def guard(request, handler):
             # Before any handler runs: a refused handshake never becomes a WebSocket.
-            reason = self.origin_policy.refusal(request.headers.get("Host"), request.headers.get("Origin"))
+            sockname = request.transport.get_extra_info("sockname") if request.transport is not None else None
+            local = sockname[0] if isinstance(sockname, tuple) and sockname else None
+            reason = self.origin_policy.refusal(request.headers.get("Host"), request.headers.get("Origin"), local)
             if reason is not None:
                 self.refused_origin += 1
                 return web.Response(status=403, text=f"refused: {reason}\n", headers=SECURITY_HEADERS)
@@ -160,7 +164,14 @@ class TeleopServer:
                     response.set_cookie(TOKEN_COOKIE, self.token, httponly=True, samesite="Strict", path="/")
             return response
 
+        async def protect(request, response):
+            # Every response as it goes out, aiohttp's own replies to malformed requests included
+            # (they never pass the middleware).
+            for name, value in SECURITY_HEADERS.items():
+                response.headers.setdefault(name, value)
+
         app = web.Application(middlewares=[guard])
+        app.on_response_prepare.append(protect)
         app.router.add_get("/", self._index)
         app.router.add_get("/static/{name}", self._static)
         app.router.add_get("/ws", self._websocket)
@@ -262,6 +273,7 @@ class TeleopServer:
             except (asyncio.CancelledError, Exception):
                 pass
             self.sessions.pop(sid, None)
+            self.recording_now.discard(sid)
             self.missed.pop(sid, None)
             self.lost.pop(sid, None)
             self.budgets.pop(sid, None)
@@ -318,6 +330,7 @@ class TeleopServer:
             if f["action"] == "start":
                 error = self._recording_limit() or session.start_recording()
                 if error is None:
+                    self.recording_now.add(sid)
                     await ws.send_str(protocol.encode("recording"))
             else:
                 error = await self._stop_recording(sid, session, ws)
@@ -325,8 +338,10 @@ class TeleopServer:
             await self._reply_error(ws, error, msg.type)
 
     def _recording_limit(self) -> str | None:
-        if self.recorded_count >= self.max_recordings:
-            return f"record: this server has written its {self.max_recordings} recordings (--max-recordings)"
+        # Recordings in progress count: sessions starting at once may not pass the limit together.
+        if self.recorded_count + len(self.recording_now) >= self.max_recordings:
+            going = f", {len(self.recording_now)} of them in progress" if self.recording_now else ""
+            return f"record: this server has its {self.max_recordings} recordings{going} (--max-recordings)"
         if self.recorded_bytes >= self.max_record_bytes:
             mb = self.max_record_bytes / 2**20
             return f"record: this server has written {mb:.0f} MB of recordings, its limit (--max-record-mb)"
@@ -344,6 +359,7 @@ class TeleopServer:
         of every session go on meanwhile. The ``recorded`` message names the file relative to the
         record folder."""
         rec, error = session.detach_recording()
+        self.recording_now.discard(sid)
         if error is not None:
             return error
         self.record_dir.mkdir(parents=True, exist_ok=True)
@@ -408,12 +424,74 @@ class TeleopServer:
 TOKEN_COOKIE = "jaxmobman_token"
 
 
+#: Seconds a connection may take to send a whole request's headers, and may then stay idle
+#: between requests, before it is closed (aiohttp's keep-alive timer runs from the connection's
+#: start and is not moved by partial data, so it bounds both).
+HEADER_TIMEOUT_S = 10.0
+
+
+def urls(server: TeleopServer, host: str, port: int) -> list[str]:
+    """The addresses to open the page at: the host given, or, listening on every address, the
+    loopback one and this machine's own addresses (each with the token when there is one)."""
+    from jaxmobman.teleop.origin import WILDCARD_HOSTS, machine_addresses
+
+    query = "" if server.token is None else f"?token={server.token}"
+    hosts = ["127.0.0.1", *machine_addresses()] if host in WILDCARD_HOSTS else [host]
+    return [f"http://{f'[{h}]' if ':' in h else h}:{port}/{query}" for h in hosts]
+
+
+@functools.cache
+def _protected_runner() -> type:
+    """An ``aiohttp.web.AppRunner`` whose connections add :data:`SECURITY_HEADERS` to aiohttp's
+    own replies too (a 400 for a malformed request is made by the connection's handler, before
+    any middleware or signal of the application sees the request)."""
+    from aiohttp import web, web_protocol, web_server
+
+    class ProtectedHandler(web_protocol.RequestHandler):
+        __slots__ = ()
+
+        def handle_error(self, request, status=500, exc=None, message=None):
+            response = super().handle_error(request, status, exc, message)
+            response.headers.update(SECURITY_HEADERS)
+            return response
+
+    class ProtectedServer(web_server.Server):
+        def __call__(self):
+            return ProtectedHandler(self, loop=self._loop, **self._kwargs)
+
+    class ProtectedRunner(web.AppRunner):
+        async def _make_server(self):
+            made = await super()._make_server()
+            made.__class__ = ProtectedServer  # the same server, whose connections are ProtectedHandlers
+            return made
+
+    return ProtectedRunner
+
+
+async def start(
+    server: TeleopServer, host: str = "127.0.0.1", port: int = 8765, header_timeout: float = HEADER_TIMEOUT_S
+):
+    """Start serving ``server`` on ``host:port`` (``port`` 0: any free one); returns ``(runner,
+    port)``, the port the socket got. ``await runner.cleanup()`` stops it."""
+    from aiohttp import web
+
+    runner = _protected_runner()(server.app(), access_log=None, keepalive_timeout=header_timeout, handle_signals=False)
+    await runner.setup()
+    site = web.TCPSite(runner, host or None, port)
+    try:
+        await site.start()
+    except BaseException:
+        await runner.cleanup()
+        raise
+    bound = runner.addresses[0][1] if runner.addresses else port
+    return runner, bound
+
+
 def serve(server: TeleopServer, host: str = "127.0.0.1", port: int = 8765, log=print) -> None:
     """Run ``server`` until interrupted (Ctrl-C). Its origin policy should name ``host``
-    (``OriginPolicy(host, ...)``) when that is not a loopback address."""
+    (``OriginPolicy(host, ...)``) when that is not a loopback address. Prints the URLs to open,
+    with the port the socket got (``port`` 0 takes a free one)."""
     import sys
-
-    from aiohttp import web
 
     # The control loop shares the interpreter with aiohttp (and, on the C MuJoCo tier, with the
     # physics callback): switch threads more often than the 5 ms default, so a step is never
@@ -422,7 +500,20 @@ def serve(server: TeleopServer, host: str = "127.0.0.1", port: int = 8765, log=p
     t0 = time.perf_counter()
     seconds = server.warm_up()
     log(f"teleop: live step compiled in {seconds:.1f} s ({time.perf_counter() - t0:.1f} s with set-up)")
-    query = "" if server.token is None else f"?token={server.token}"
-    sessions = f"up to {server.max_sessions} sessions"
-    log(f"teleop: open http://{host}:{port}/{query} (tier {server.tier}, {sessions}, Ctrl-C stops)")
-    web.run_app(server.app(), host=host, port=port, print=None, access_log=None)
+
+    async def run() -> None:
+        runner, bound = await start(server, host, port)
+        try:
+            sessions = f"up to {server.max_sessions} sessions"
+            for i, url in enumerate(urls(server, host, bound)):
+                lead = "teleop: open" if i == 0 else "            or"
+                tail = f" (tier {server.tier}, {sessions}, Ctrl-C stops)" if i == 0 else ""
+                log(f"{lead} {url}{tail}")
+            await asyncio.Event().wait()
+        finally:
+            await runner.cleanup()
+
+    try:
+        asyncio.run(run())
+    except KeyboardInterrupt:
+        log("teleop: stopped")
