@@ -97,14 +97,14 @@ def _check_writable(parser: argparse.ArgumentParser, out: str, flag: str = "--ou
     return path
 
 
-def _check_output_file(parser: argparse.ArgumentParser, flag: str, name: str) -> Path:
+def _check_output_file(parser: argparse.ArgumentParser, flag: str, name: str, example: str) -> Path:
     """An output file that the command writes at its end, checked before the work: a name, not a
     folder or a device, in a folder that can be written."""
     path = Path(name)
     if not name.strip() or name.endswith(("/", "\\")):
         parser.error(f"{flag} {name!r}: expected a file name")
     if path.is_dir():
-        parser.error(f"{flag} {name}: is a folder; expected a file name (e.g. {Path(name) / 'scenarios.npz'})")
+        parser.error(f"{flag} {name}: is a folder; expected a file name (e.g. {Path(name) / example})")
     if path.exists() and not path.is_file():
         parser.error(f"{flag} {name}: is not a regular file (a device or a pipe); expected a file name")
     _check_writable(parser, str(path.parent), flag)
@@ -569,7 +569,7 @@ def _tune(parser, args) -> int:
 
 
 def _bench(parser, args) -> int:
-    _check_output_file(parser, "--out", args.out)
+    _check_output_file(parser, "--out", args.out, "bench.json")
     from jaxmobman.bench import throughput
 
     argv = ["--out", args.out, "--n", str(args.n), "--horizon", str(args.horizon), "--repeats", str(args.repeats)]
@@ -669,7 +669,7 @@ def _sweep(parser, args) -> int:
         n = args.n or 4096
     out = _check_writable(parser, args.out)
     if args.save_scenarios:
-        _check_output_file(parser, "--save-scenarios", args.save_scenarios)
+        _check_output_file(parser, "--save-scenarios", args.save_scenarios, "scenarios.npz")
 
     from jaxmobman.closed_loop import default_chunk_size
     from jaxmobman.sweep import SweepConfig, format_summary, run_sweep
