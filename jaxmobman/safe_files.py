@@ -214,67 +214,84 @@ def read_npz(
     rows: Callable[[str, tuple], int | None] | None = None,
     limit_note: str = "",
 ) -> dict[str, np.ndarray]:
-    """The arrays of the .npz archive ``path``, each ``.npy`` header checked before its data is read.
+    """The arrays of the .npz archive ``path`` (a regular file), each ``.npy`` header checked
+    before its data is read (:func:`parse_npz`)."""
+    with open_regular(path, what, error) as f:
+        return parse_npz(f, str(path), max_bytes, error, what, rows, limit_note)
+
+
+def parse_npz(
+    f: BinaryIO | bytes,
+    source: str,
+    max_bytes: int,
+    error: type[ValueError] = FileError,
+    what: str = "an .npz archive",
+    rows: Callable[[str, tuple], int | None] | None = None,
+    limit_note: str = "",
+) -> dict[str, np.ndarray]:
+    """The arrays of an .npz archive given as a seekable binary file or as its bytes, each ``.npy``
+    header checked before its data is read.
 
     Args:
+      source: what the errors name (the file's path).
       max_bytes: the most bytes of array data read in all (from the headers, before reading).
       rows: ``rows(name, shape)`` -> how many rows of that member to read (None: all); the rest of
         the member is never read.
       limit_note: appended to the size-limit error (e.g. how a flag limits the rows read).
 
     Raises:
-      error: naming the file and the member: not a regular file, not a zip archive, truncated,
-        a bad CRC, a header that is not a literal, a negative or non-integer dimension, objects,
-        data beyond ``max_bytes``.
+      error: naming ``source`` and the member: not a zip archive, truncated, a bad CRC, a header
+        that is not a literal, a negative or non-integer dimension, objects, data beyond
+        ``max_bytes``.
     """
     import zipfile
     import zlib
 
-    source = str(path)
-    with open_regular(path, what, error) as f:
-        head = f.read(6)
-        if not head:
-            raise error(f"{source}: the file is empty; expected {what}")
-        if head == b"\x93NUMPY":
-            raise error(f"{source}: a single array (.npy); expected {what}")
+    if isinstance(f, bytes):
+        f = io.BytesIO(f)
+    head = f.read(6)
+    if not head:
+        raise error(f"{source}: the file is empty; expected {what}")
+    if head == b"\x93NUMPY":
+        raise error(f"{source}: a single array (.npy); expected {what}")
+    f.seek(0)
+    arrays: dict[str, np.ndarray] = {}
+    total = 0
+    try:
+        if not zipfile.is_zipfile(f):
+            raise error(f"{source}: not an .npz archive (no zip directory: truncated, or another format)")
         f.seek(0)
-        arrays: dict[str, np.ndarray] = {}
-        total = 0
-        try:
-            if not zipfile.is_zipfile(f):
-                raise error(f"{source}: not an .npz archive (no zip directory: truncated, or another format)")
-            f.seek(0)
-            with zipfile.ZipFile(f) as archive:
-                members = [info for info in archive.infolist() if info.filename.endswith(".npy")]
-                if len(members) > MAX_MEMBERS:
-                    raise error(f"{source}: {len(members)} arrays; expected at most {MAX_MEMBERS}")
-                for info in members:
-                    name = info.filename[:-4]
-                    if name in arrays:
-                        raise error(f"{source}: the array {_short(name, 60)!r} appears twice")
-                    with archive.open(info) as member:
-                        shape, fortran, dtype = _read_header(member, source, name, error)
-                        kept = shape
-                        wanted = None if rows is None else rows(name, shape)
-                        if wanted is not None and len(shape) >= 1 and not fortran:
-                            kept = (min(shape[0], wanted), *shape[1:])
-                        nbytes = math.prod(kept) * dtype.itemsize
-                        total += nbytes
-                        if total > max_bytes:
-                            raise error(
-                                f"{source}: {name} is {shape} {dtype} by its header: the file's arrays would take "
-                                f"{total / 2**30:.3g} GiB, beyond the {max_bytes / 2**30:.3g} GiB limit{limit_note}"
-                            )
-                        data = member.read(nbytes)
-                        if len(data) < nbytes:
-                            raise error(f"{source}: {name} is truncated ({len(data)} of {nbytes} bytes)")
-                        arrays[name] = np.frombuffer(data, dtype).reshape(kept, order="F" if fortran else "C").copy()
-        except error:
-            raise
-        except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
-            raise error(f"{source}: not a readable .npz archive ({type(exc).__name__}: {_short(exc)})") from None
-        except NotImplementedError as exc:  # a compression method zipfile does not know
-            raise error(f"{source}: not a readable .npz archive ({_short(exc)})") from None
+        with zipfile.ZipFile(f) as archive:
+            members = [info for info in archive.infolist() if info.filename.endswith(".npy")]
+            if len(members) > MAX_MEMBERS:
+                raise error(f"{source}: {len(members)} arrays; expected at most {MAX_MEMBERS}")
+            for info in members:
+                name = info.filename[:-4]
+                if name in arrays:
+                    raise error(f"{source}: the array {_short(name, 60)!r} appears twice")
+                with archive.open(info) as member:
+                    shape, fortran, dtype = _read_header(member, source, name, error)
+                    kept = shape
+                    wanted = None if rows is None else rows(name, shape)
+                    if wanted is not None and len(shape) >= 1 and not fortran:
+                        kept = (min(shape[0], wanted), *shape[1:])
+                    nbytes = math.prod(kept) * dtype.itemsize
+                    total += nbytes
+                    if total > max_bytes:
+                        raise error(
+                            f"{source}: {name} is {shape} {dtype} by its header: the file's arrays would take "
+                            f"{total / 2**30:.3g} GiB, beyond the {max_bytes / 2**30:.3g} GiB limit{limit_note}"
+                        )
+                    data = member.read(nbytes)
+                    if len(data) < nbytes:
+                        raise error(f"{source}: {name} is truncated ({len(data)} of {nbytes} bytes)")
+                    arrays[name] = np.frombuffer(data, dtype).reshape(kept, order="F" if fortran else "C").copy()
+    except error:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
+        raise error(f"{source}: not a readable .npz archive ({type(exc).__name__}: {_short(exc)})") from None
+    except NotImplementedError as exc:  # a compression method zipfile does not know
+        raise error(f"{source}: not a readable .npz archive ({_short(exc)})") from None
     return arrays
 
 
@@ -285,4 +302,13 @@ def npz_bytes(arrays: dict[str, Any]) -> bytes:
     return buffer.getvalue()
 
 
-__all__ = ["FileError", "npz_bytes", "open_regular", "parse_json", "read_bounded", "read_json", "read_npz"]
+__all__ = [
+    "FileError",
+    "npz_bytes",
+    "open_regular",
+    "parse_json",
+    "parse_npz",
+    "read_bounded",
+    "read_json",
+    "read_npz",
+]

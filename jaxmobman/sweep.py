@@ -32,7 +32,7 @@ from jaxmobman.controllers.paper import PaperController
 from jaxmobman.metrics import Metrics, format_summary, rollout_metrics, summarize
 from jaxmobman.plants import HOST_CALLBACK_TIERS, MJX_MAX_PER_DEVICE, make_plant
 from jaxmobman.robot import Robot
-from jaxmobman.safe_files import npz_bytes, read_bounded, read_json, read_npz
+from jaxmobman.safe_files import npz_bytes, parse_npz, read_bounded, read_json, read_npz
 from jaxmobman.scenario import GeneratorConfig, Scenario, draw_program, key_parts, random_scenarios
 
 
@@ -275,7 +275,8 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     if collective:
         from jaxmobman import distributed
 
-        held = {span: _read_chunk(done[span] if span in done else _written(chunks_dir, *span), run_id) for span in mine}
+        held = verified_chunks(chunks_dir, mine, run_id, log)
+        _refuse_missing(chunks_dir, [s for s in mine if s not in held])
         every = distributed.gather_chunks(spans, index, count, held, size)  # every process waits here
         shutil.rmtree(chunks_dir, ignore_errors=True)
         if index != 0:
@@ -285,10 +286,11 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     else:
         present = verified_chunks(chunks_dir, spans, run_id, log)
         missing = [s for s in spans if s not in present]
-        if missing:
+        if missing and count > 1:
             log(f"part {index}/{count} done; {len(missing)} of {len(spans)} chunks still to come from the other parts")
             return None
-        parts = [_read_chunk(present[s], run_id) for s in spans]
+        _refuse_missing(chunks_dir, missing)
+        parts = [present[s] for s in spans]
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in Metrics._fields}
     summary = summarize(metrics, constraint_names(controller))
     summary.update(
@@ -370,46 +372,37 @@ def write_chunk(chunks_dir: Path, start: int, stop: int, arrays: dict) -> Path:
     return path
 
 
-def _written(chunks_dir: Path, start: int, stop: int) -> Path:
-    found = sorted(chunks_dir.glob(f"{_chunk_prefix(start, stop)}.*.npz"))
-    if not found:
-        raise ValueError(f"{chunks_dir}: the chunk {_chunk_prefix(start, stop)} this process wrote is gone")
-    return found[-1]
-
-
-def _chunk_problem(path: Path, run_id: str) -> str | None:
-    """Why the chunk file ``path`` cannot be used for run ``run_id``, or None when it can."""
+def _load_chunk(path: Path, run_id: str) -> tuple[dict | None, str | None]:
+    """``(metrics, None)`` of the chunk file ``path`` of run ``run_id``, or ``(None, why not)``:
+    its bytes read once, checked against the digest in its name, then parsed."""
     parts = path.name.split(".")
     if len(parts) != 3 or len(parts[1]) != 16:
-        return "no digest in its name (written by an earlier version, or not by jaxmobman)"
+        return None, "no digest in its name (written by an earlier version, or not by jaxmobman)"
     try:
         data = read_bounded(path, MAX_RESULT_BYTES, "a sweep chunk")
+        if hashlib.sha256(data).hexdigest()[:16] != parts[1]:
+            return None, "its bytes do not match the digest in its name (truncated, garbled or edited)"
+        chunk = parse_npz(data, str(path), MAX_RESULT_BYTES, what="a sweep chunk")
     except ValueError as exc:
-        return str(exc)
-    if hashlib.sha256(data).hexdigest()[:16] != parts[1]:
-        return "its bytes do not match the digest in its name (truncated, garbled or edited)"
-    try:
-        chunk = read_npz(path, MAX_RESULT_BYTES, what="a sweep chunk")
-    except ValueError as exc:
-        return str(exc)
+        return None, str(exc)
     if str(chunk.get("run_id", "")) != run_id:
-        return f"it belongs to run {str(chunk.get('run_id'))[:40]}, not {run_id}"
+        return None, f"it belongs to run {str(chunk.get('run_id'))[:40]}, not {run_id}"
     missing = [k for k in Metrics._fields if k not in chunk]
     if missing:
-        return f"it lacks the metrics {missing}"
-    return None
+        return None, f"it lacks the metrics {missing}"
+    return {k: chunk[k] for k in Metrics._fields}, None
 
 
 def verified_chunks(chunks_dir: Path, spans: list[tuple[int, int]], run_id: str, log=print) -> dict:
-    """``{(start, stop): path}`` of the chunks of ``spans`` present in ``chunks_dir`` and whole:
+    """``{(start, stop): metrics}`` of the chunks of ``spans`` present in ``chunks_dir`` and whole:
     each file's digest checked against its bytes, its run id against ``run_id``. A bad chunk is
     removed with a warning (``log``), so that it is computed again."""
     good = {}
     for start, stop in spans:
         for path in sorted(chunks_dir.glob(f"{_chunk_prefix(start, stop)}*.npz")):
-            problem = _chunk_problem(path, run_id)
+            metrics, problem = _load_chunk(path, run_id)
             if problem is None and (start, stop) not in good:
-                good[(start, stop)] = path
+                good[(start, stop)] = metrics
                 continue
             if problem is not None:
                 log(f"warning: {path}: {problem}; computing this chunk again")
@@ -417,13 +410,14 @@ def verified_chunks(chunks_dir: Path, spans: list[tuple[int, int]], run_id: str,
     return good
 
 
-def _read_chunk(path: Path, run_id: str) -> dict:
-    """A verified chunk's metrics (checked again to be of run ``run_id``)."""
-    problem = _chunk_problem(path, run_id)
-    if problem is not None:
-        raise ValueError(f"{path}: {problem}; rerun with --resume to compute it again")
-    chunk = read_npz(path, MAX_RESULT_BYTES, what="a sweep chunk")
-    return {k: chunk[k] for k in Metrics._fields}
+def _refuse_missing(chunks_dir: Path, missing: list[tuple[int, int]]) -> None:
+    """Raise when chunks this process has just written went missing or bad (each bad one was
+    named in a warning and removed)."""
+    if missing:
+        raise ValueError(
+            f"{chunks_dir}: the chunks {[_chunk_prefix(*s) for s in missing[:4]]} went missing or bad after they "
+            "were written; rerun with --resume to compute them again"
+        )
 
 
 #: The files a finished sweep leaves in its folder (a new run of another configuration keeps an

@@ -203,3 +203,25 @@ def test_the_root_folder_or_an_empty_name_as_out_is_refused(capsys, out):
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert "--out" in err and ("the root folder" in err or "expected a folder name" in err), err
+
+
+def test_a_chunk_spoilt_after_it_was_written_fails_the_sweep_instead_of_ending_it_silently(
+    tmp_path, monkeypatch, capsys
+):
+    from jaxmobman import sweep
+
+    real = sweep.write_chunk
+
+    def spoilt(*args):
+        path = real(*args)
+        path.write_bytes(path.read_bytes()[:100])  # as a disk error between the write and the end
+        return path
+
+    monkeypatch.setattr(sweep, "write_chunk", spoilt)
+    out = tmp_path / "d"
+    with pytest.raises(SystemExit):
+        _sweep(out)
+    captured = capsys.readouterr()
+    assert "went missing or bad after they were written; rerun with --resume" in captured.err
+    assert "computing this chunk again" in captured.out
+    assert not (out / "summary.json").exists()

@@ -164,14 +164,9 @@ class TeleopServer:
                     response.set_cookie(TOKEN_COOKIE, self.token, httponly=True, samesite="Strict", path="/")
             return response
 
-        async def protect(request, response):
-            # Every response as it goes out, aiohttp's own replies to malformed requests included
-            # (they never pass the middleware).
-            for name, value in SECURITY_HEADERS.items():
-                response.headers.setdefault(name, value)
-
+        # aiohttp's own replies to malformed requests never reach this middleware: the runner's
+        # connection handler adds the headers to them (_protected_runner).
         app = web.Application(middlewares=[guard])
-        app.on_response_prepare.append(protect)
         app.router.add_get("/", self._index)
         app.router.add_get("/static/{name}", self._static)
         app.router.add_get("/ws", self._websocket)
