@@ -6,12 +6,12 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= runs
 
-.PHONY: demo test test-slow test-all lint format reproduce bench bench-dynamics bench-teleop teleop browser clean
+.PHONY: demo test test-marked test-slow test-all ci lint format docs reproduce bench bench-dynamics bench-teleop teleop browser clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q -e ".[dev,docs]"
 	touch $(STAMP)
 
 ## The main job: a batched evaluation sweep of 4096 random scenarios on the default robot and gains.
@@ -45,27 +45,44 @@ browser:
 	  echo "installing Debian's chromium for the browser test"; \
 	  $$SUDO apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium >/dev/null; }
 
-## Lint and the default test suite (what CI runs). One worker more than the cores: the tests spend
-## much of their time compiling (one core each) and waiting on subprocesses, so a third worker on
-## two cores keeps both busy (measured here: 8 min 15 s against 10 min 32 s with two).
+## Lint and the default test suite (the README's command): every case but the slow ones and the
+## expensive groups (MJX compiles, notebooks, the wheel build, Chromium), which `make test-marked`
+## runs. One worker more than the cores: the tests spend much of their time compiling (one core
+## each) and waiting on subprocesses, so a third worker on two cores keeps both busy.
 TEST_WORKERS ?= $(shell $(PYTHON) -c "import os; print(len(os.sched_getaffinity(0)) + 1)")
-test: $(STAMP) lint browser
-	$(BIN)/pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile --durations=15
+MARKED := mjx or notebook or packaging or browser
+PYTEST := $(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=10
+test: $(STAMP) lint
+	$(PYTEST) -m "not slow and not ($(MARKED))"
+
+## The expensive groups: MJX compiles, the notebooks, the wheel build and install, the browser.
+test-marked: $(STAMP) browser
+	$(PYTEST) -m "not slow and ($(MARKED))"
 
 ## The slow cases only.
-test-slow: $(STAMP)
-	$(BIN)/pytest -q -m slow -n $(TEST_WORKERS) --dist loadfile --durations=15
+test-slow: $(STAMP) browser
+	$(PYTEST) -m slow
 
+## Every case, in one run.
 test-all: $(STAMP) lint browser
-	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(PYTEST)
 
+## What CI runs (.ci/run): every group and the documentation site.
+ci: test test-marked test-slow docs
+
+## The import-linter layers contract ([tool.importlinter] in pyproject.toml) and ruff.
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports --no-cache
+
+## The documentation site in docs/_build/html, warnings as errors (the notebooks executed small).
+docs: $(STAMP)
+	$(BIN)/sphinx-build -W --keep-going -b html -q docs docs/_build/html
 
 format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache docs/_build docs/studies/notebooks docs/reference/api

@@ -10,7 +10,7 @@ from pathlib import Path
 
 def write_record(out: str | Path, record: dict) -> int:
     """Write a benchmark's ``record`` to the JSON file ``out`` (atomically), say so; the exit status 0."""
-    from jaxmobman._util import write_json
+    from jaxmobman.runtime.files import write_json
 
     out = Path(out)
     write_json(out, record)
@@ -30,11 +30,11 @@ def alternate(forms: dict, n: int, horizon: int, chunk: int, repeats: int) -> tu
     import jax
 
     import jaxmobman as jm
-    from jaxmobman.closed_loop import _batched, _round_chunk
-    from jaxmobman.scenario import GeneratorConfig, random_scenarios
+    from jaxmobman.sim.batching import round_chunk, vmap_chunk
+    from jaxmobman.sim.scenario import GeneratorConfig, random_scenarios
 
     robot, gains = jm.Robot(), jm.Gains()
-    size = _round_chunk(chunk)
+    size = round_chunk(chunk)
     config = GeneratorConfig(horizon=horizon)
     chunks = [random_scenarios(jax.random.key(0), size, config, robot, start=s) for s in range(0, n, size)]
     devices = jax.local_devices()
@@ -46,7 +46,7 @@ def alternate(forms: dict, n: int, horizon: int, chunk: int, repeats: int) -> tu
     )
     for name, (fn, tracing) in forms.items():
         jax.clear_caches()  # every form traced afresh, under its own context
-        batched = _batched(fn, 2)
+        batched = vmap_chunk(fn, 2)
         shared = [jax.device_put((robot, gains), d) for d in devices]
         t0 = time.perf_counter()
         with tracing() if tracing is not None else contextlib.nullcontext():
@@ -93,11 +93,12 @@ def side_by_side_main(argv, prog: str, doc: str, run, out: str, **defaults) -> i
     chunk, repeats)`` on one device per core, as a sweep has, and writes its record."""
     import argparse
 
-    from jaxmobman.cli import _positive_int, configure_host_devices  # stdlib only until called
+    from jaxmobman.apps.argtypes import positive_int
+    from jaxmobman.runtime.devices import configure_host_devices
 
     parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
     for flag in ("n", "horizon", "chunk", "repeats"):
-        parser.add_argument(f"--{flag}", type=_positive_int(f"--{flag}"), default=defaults[flag])
+        parser.add_argument(f"--{flag}", type=positive_int(f"--{flag}"), default=defaults[flag])
     parser.add_argument("--out", default=out)
     args = parser.parse_args(argv)
     configure_host_devices()  # no compilation cache: compile times stay compile times

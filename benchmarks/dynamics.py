@@ -35,7 +35,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE.parent) not in sys.path:
     sys.path.insert(0, str(HERE.parent))
 
-from jaxmobman.bench.throughput import _best  # noqa: E402
+from jaxmobman.apps.bench.throughput import best_time  # noqa: E402
 
 #: MJX settings measured (label -> MJXPlant keyword arguments).
 MJX_VARIANTS = {
@@ -50,7 +50,7 @@ def _scenarios(n: int, horizon: int):
     import jax
 
     import jaxmobman as jm
-    from jaxmobman.scenario import GeneratorConfig, random_scenarios
+    from jaxmobman.sim.scenario import GeneratorConfig, random_scenarios
 
     return random_scenarios(jax.random.key(0), n, GeneratorConfig(horizon=horizon), jm.Robot())
 
@@ -65,8 +65,8 @@ def measure_anchor(n: int, horizon: int, substeps: int, repeats: int) -> dict:
     from mujoco import rollout
 
     import jaxmobman as jm
+    from jaxmobman.eval.sim_to_sim import run_tier
     from jaxmobman.plants import MujocoPlant
-    from jaxmobman.sim_to_sim import run_tier
 
     robot = jm.Robot()
     plant = MujocoPlant(robot)
@@ -89,7 +89,7 @@ def measure_anchor(n: int, horizon: int, substeps: int, repeats: int) -> dict:
     out = {"threads": threads}
     for label, ctrl in (("closed_loop_controls", closed), ("random_controls", random)):
         long = np.repeat(ctrl, substeps, axis=1)  # (N, T * substeps, nu)
-        one_call = _best(lambda long=long: runner.rollout(m, data, initial, long, nstep=steps), repeats)
+        one_call = best_time(lambda long=long: runner.rollout(m, data, initial, long, nstep=steps), repeats)
 
         def per_period(ctrl=ctrl):
             state = initial
@@ -99,7 +99,7 @@ def measure_anchor(n: int, horizon: int, substeps: int, repeats: int) -> dict:
                 )
                 state = states[:, -1]
 
-        per_call = _best(per_period, repeats)
+        per_call = best_time(per_period, repeats)
         out[label] = {
             "one_call_control_steps_per_s": n * horizon / one_call,
             "per_period_control_steps_per_s": n * horizon / per_call,
@@ -116,9 +116,9 @@ def measure_tier(tier: str, n: int, horizon: int, repeats: int, **settings) -> d
     import numpy as np
 
     import jaxmobman as jm
-    from jaxmobman.closed_loop import chunk_runner
+    from jaxmobman.eval.sweep import sweep_function, tier_chunking
     from jaxmobman.plants import make_plant
-    from jaxmobman.sweep import sweep_function, tier_chunking
+    from jaxmobman.sim.batching import chunk_runner
 
     robot, gains = jm.Robot(), jm.Gains()
     scenarios = _scenarios(n, horizon)
@@ -136,7 +136,7 @@ def measure_tier(tier: str, n: int, horizon: int, repeats: int, **settings) -> d
     def all_chunks():
         results[:] = [run(c, robot, gains) for c in chunks]
 
-    wall = _best(all_chunks, repeats)
+    wall = best_time(all_chunks, repeats)
     steady_first = wall / len(chunks)
     metrics = {k: np.concatenate([getattr(r, k) for r in results]) for k in results[0]._fields}
     return {
@@ -170,7 +170,7 @@ def agreement(n: int = 32, horizon: int = 300) -> dict:
     import numpy as np
 
     import jaxmobman as jm
-    from jaxmobman.closed_loop import batch_rollout
+    from jaxmobman.sim.rollout import batch_rollout
 
     robot = jm.Robot()
     sc = _scenarios(n, horizon)
@@ -202,7 +202,7 @@ def run(
 ) -> dict:
     import jax
 
-    from jaxmobman.bench.throughput import _machine
+    from jaxmobman.apps.bench.throughput import machine_info
 
     variants = MJX_VARIANTS if variants is None else variants
     substeps = 2
@@ -230,7 +230,7 @@ def run(
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "devices": jax.local_device_count(),
         "agreement": agreement(),
-        "machine": _machine(),
+        "machine": machine_info(),
         "repeats": repeats,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
@@ -303,14 +303,14 @@ def main(argv: list[str] | None = None) -> int:
         record = run(n=16, horizon=10, repeats=1, variants={"default": {}}, no_flag=False)
     else:
         record = run(n=args.n, horizon=args.horizon, repeats=args.repeats)
-    from jaxmobman._util import write_json
+    from jaxmobman.runtime.files import write_json
 
     print(f"wrote {write_json(args.out, record)}")
     return 0
 
 
 if __name__ == "__main__":
-    from jaxmobman.cli import configure_host_devices, configure_xla_for_mjx
+    from jaxmobman.runtime.devices import configure_host_devices, configure_xla_for_mjx
 
     if not os.environ.get("JAXMOBMAN_BENCH_CHILD"):
         configure_xla_for_mjx()

@@ -38,14 +38,15 @@ def tuning_problem(n: int, horizon: int, tier: str = "kinematic"):
     import jax
 
     import jaxmobman as jm
-    from jaxmobman import tuning as tu
     from jaxmobman.plants import make_plant
-    from jaxmobman.scenario import GeneratorConfig
+    from jaxmobman.sim.scenario import GeneratorConfig
+    from jaxmobman.tune import params as tune_params
+    from jaxmobman.tune import problem as tune_problem
 
     robot, base = jm.Robot(), jm.Gains()
     batch = jm.random_scenarios(jax.random.key(0), n, GeneratorConfig(horizon=horizon), robot)
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
-    return robot, base, theta, batch, tu.Problem(plant=make_plant(tier, robot))
+    theta = tune_params.gains_to_theta(base, tune_params.DEFAULT_PARAMETERS)
+    return robot, base, theta, batch, tune_problem.Problem(plant=make_plant(tier, robot))
 
 
 def run(
@@ -56,13 +57,13 @@ def run(
 
     import jax
 
-    from benchmarks.profile_sweep import _before_fusion, recomputation
-    from jaxmobman import tuning as tu
+    from benchmarks.profile_sweep import before_fusion, recomputation
     from jaxmobman.plants import make_plant
+    from jaxmobman.tune import problem as tune_problem
 
     robot, base, theta, batch, problem = tuning_problem(n, horizon, tier)
     plain = dataclasses.replace(problem, checkpoint=False)
-    programs = {"forward": lambda th, sc: tu.batch_loss(plain, robot, base, th, sc)}
+    programs = {"forward": lambda th, sc: tune_problem.batch_loss(plain, robot, base, th, sc)}
     if tier == "kinematic":  # reverse mode (MJX's solver loop has none)
         unfenced = dataclasses.replace(problem, fence_cotangents=False)
         for name, p in (
@@ -70,10 +71,10 @@ def run(
             ("gradient_checkpointed_unfenced", unfenced),
             ("gradient_plain", plain),
         ):
-            programs[name] = jax.value_and_grad(lambda th, sc, p=p: tu.batch_loss(p, robot, base, th, sc))
+            programs[name] = jax.value_and_grad(lambda th, sc, p=p: tune_problem.batch_loss(p, robot, base, th, sc))
     # Forward mode: one tangent per tuned number, batched; no tape, so no checkpoint needed.
-    programs["gradient_forward_mode"] = lambda th, sc: tu.forward_value_and_grad(
-        lambda t: tu.batch_loss(plain, robot, base, t, sc), th
+    programs["gradient_forward_mode"] = lambda th, sc: tune_problem.forward_value_and_grad(
+        lambda t: tune_problem.batch_loss(plain, robot, base, t, sc), th
     )
     record = {"benchmark": "gradient", "tier": tier, "n": n, "horizon": horizon, "dtype": "float32"}
     for name, fn in programs.items():
@@ -84,7 +85,7 @@ def run(
         best = min(_time(lambda c=compiled: jax.block_until_ready(c(theta, batch))) for _ in range(repeats))
         record[name] = {"s": best, "compile_s": compile_s, "memory_mb": _mb(compiled)}
         log(f"  {name}: {best:.2f} s (compile {compile_s:.1f} s), XLA memory {record[name]['memory_mb']:.0f} MB")
-        before = None if dump is None else _before_fusion(dump, compiled.as_text())
+        before = None if dump is None else before_fusion(dump, compiled.as_text())
         if before is not None:  # what XLA's fusion recomputes, per control step (forward and reverse scans)
             ops = recomputation(before, compiled.as_text(), make_plant(tier, robot).substeps, n, every_loop=True)
             record[name]["ops_per_step_executed"] = ops["ops_per_step_executed"]
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     if args.tier == "mjx":
-        from jaxmobman.cli import configure_xla_for_mjx
+        from jaxmobman.runtime.devices import configure_xla_for_mjx
 
         configure_xla_for_mjx()
     for name in ("n", "horizon", "repeats"):

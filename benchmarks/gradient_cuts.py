@@ -45,9 +45,9 @@ CUTS: dict[str, tuple[str, tuple]] = {
     "context_configuration": ("the context's configuration and arm terms (ctx.q, ctx.arm)", ("context", ("q", "arm"))),
     "context_gains": ("the gains as the constraints read them (ctx.gains)", ("context", ("gains",))),
     "bounds": ("the damped bounds (input_bounds)", ("jaxmobman.controllers.paper:PaperController", "input_bounds")),
-    "input_gradients": ("the constraints' input gradients", ("jaxmobman.linalg:ScalarForm", "input_gradients")),
+    "input_gradients": ("the constraints' input gradients", ("jaxmobman.model.linalg:ScalarForm", "input_gradients")),
     "tangential": ("the tangential input", ("jaxmobman.controllers.paper:PaperController", "_tangential_input")),
-    "pseudo_inverse": ("the pseudo-inverse", ("jaxmobman.linalg:ScalarForm", "pseudo_inverse")),
+    "pseudo_inverse": ("the pseudo-inverse", ("jaxmobman.model.linalg:ScalarForm", "pseudo_inverse")),
     "set_point": ("the set-point filter", ("jaxmobman.controllers.paper:PaperController", "_set_point")),
     "slowing": ("the directional slowing", ("jaxmobman.controllers.paper:PaperController", "slow_towards_constraints")),
 }
@@ -108,7 +108,7 @@ def run(n: int = 1024, horizon: int = 300, repeats: int = 5, cuts: tuple[str, ..
     import numpy as np
 
     from benchmarks.gradient import tuning_problem
-    from jaxmobman import tuning as tu
+    from jaxmobman.tune import problem as tune_problem
 
     robot, base, theta, batch, problem = tuning_problem(n, horizon)
     plain = dataclasses.replace(problem, checkpoint=False)
@@ -116,8 +116,8 @@ def run(n: int = 1024, horizon: int = 300, repeats: int = 5, cuts: tuple[str, ..
     def program(name: str) -> Callable:
         """A new function for each program, so ``jax.jit`` traces each afresh (under its cut)."""
         if name == "forward":  # as benchmarks/gradient.py times it
-            return lambda th, sc: tu.batch_loss(plain, robot, base, th, sc)
-        return jax.value_and_grad(lambda th, sc: tu.batch_loss(problem, robot, base, th, sc))
+            return lambda th, sc: tune_problem.batch_loss(plain, robot, base, th, sc)
+        return jax.value_and_grad(lambda th, sc: tune_problem.batch_loss(problem, robot, base, th, sc))
 
     record = {"benchmark": "gradient_cuts", "n": n, "horizon": horizon, "repeats": repeats, "dtype": "float32"}
     programs: dict[str, Callable] = {}
@@ -166,12 +166,12 @@ def run(n: int = 1024, horizon: int = 300, repeats: int = 5, cuts: tuple[str, ..
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    from jaxmobman.cli import _positive_int  # stdlib only until called
+    from jaxmobman.apps.argtypes import positive_int
 
     parser = argparse.ArgumentParser(prog="benchmarks/gradient_cuts.py", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--n", type=_positive_int("--n"), default=1024)
-    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=300)
-    parser.add_argument("--repeats", type=_positive_int("--repeats"), default=5)
+    parser.add_argument("--n", type=positive_int("--n"), default=1024)
+    parser.add_argument("--horizon", type=positive_int("--horizon"), default=300)
+    parser.add_argument("--repeats", type=positive_int("--repeats"), default=5)
     parser.add_argument("--cuts", default=",".join(CUTS), help=f"comma-separated, of: {', '.join(CUTS)} (default all)")
     parser.add_argument("--out", default="runs/bench_gradient_cuts.json")
     args = parser.parse_args(argv)

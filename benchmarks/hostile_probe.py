@@ -141,7 +141,10 @@ def _interrupted_sweep(tree: Path, work: Path, name: str) -> Path:
     """A sweep of 8 scenarios in chunks of 2 stopped after its second chunk (by a patched writer)."""
     out = work / name
     code = (
-        "import sys, jaxmobman.sweep as sw, jaxmobman._util as u\n"
+        "try:\n"  # the layered tree, or an earlier flat one
+        "    import jaxmobman.eval.sweep as sw\n"
+        "except ImportError:\n"
+        "    import jaxmobman.sweep as sw\n"
         "from jaxmobman.cli import main\n"
         "calls = [0]\n"
         "real = sw.atomic_write\n"

@@ -48,19 +48,19 @@ if str(HERE.parent) not in sys.path:
 #: Modules whose functions get a named scope (the law, its constraints, the plant, the kinematics).
 SCOPED = (
     "jaxmobman.controllers.paper",
-    "jaxmobman.controllers.qp",
+    "jaxmobman.controllers.wholebody",
     "jaxmobman.plants.kinematic",
-    "jaxmobman.setpoint",
-    "jaxmobman.arbitration",
+    "jaxmobman.model.setpoint",
+    "jaxmobman.model.arbitration",
     "jaxmobman.constraints.base",
     "jaxmobman.constraints.obstacle",
     "jaxmobman.constraints.joint_limit",
     "jaxmobman.constraints.manipulability",
-    "jaxmobman.linalg",
-    "jaxmobman.kinematics",
-    "jaxmobman.control",
-    "jaxmobman.qp",
-    "jaxmobman.metrics",
+    "jaxmobman.model.linalg",
+    "jaxmobman.model.kinematics",
+    "jaxmobman.model.law",
+    "jaxmobman.core.boxqp",
+    "jaxmobman.eval.metrics",
 )
 #: HLO operations counted as transcendental (or as costly as one).
 TRANSCENDENTAL = (
@@ -335,7 +335,7 @@ def fusion_dump():
         shutil.rmtree(dump, ignore_errors=True)
 
 
-def _before_fusion(dump: str, hlo: str) -> str | None:
+def before_fusion(dump: str, hlo: str) -> str | None:
     """The program ``hlo``'s module just before XLA's fusion pass, from the dump folder ``dump``."""
     name = re.match(r"HloModule (\S+?),", hlo).group(1)
     found = sorted(glob.glob(os.path.join(dump, f"module_*.{name}.*before_fusion.txt")))
@@ -352,15 +352,15 @@ def run(
     import jax
 
     import jaxmobman as jm
-    from jaxmobman.closed_loop import _batched
     from jaxmobman.controllers import make_controller
-    from jaxmobman.scenario import GeneratorConfig
-    from jaxmobman.sweep import sweep_function
+    from jaxmobman.eval.sweep import sweep_function
+    from jaxmobman.sim.batching import vmap_chunk
+    from jaxmobman.sim.scenario import GeneratorConfig
 
     robot, gains, plant = jm.Robot(), jm.Gains(), jm.KinematicPlant()
     config = GeneratorConfig(horizon=horizon)
     scenarios = jm.random_scenarios(jax.random.key(0), n, config, robot)
-    fn = _batched(sweep_function(plant, make_controller(controller), config.dt), 2)
+    fn = vmap_chunk(sweep_function(plant, make_controller(controller), config.dt), 2)
     t0 = time.perf_counter()
     compiled = fn.lower(scenarios, robot, gains).compile()
     compile_s = time.perf_counter() - t0
@@ -376,7 +376,7 @@ def run(
         "compile_s": compile_s,
         **hlo_counts(hlo, plant.substeps),
     }
-    before = None if dump is None else _before_fusion(dump, hlo)
+    before = None if dump is None else before_fusion(dump, hlo)
     if before is not None:
         record.update(recomputation(before, hlo, plant.substeps, n))
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
@@ -419,13 +419,14 @@ def format_record(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from jaxmobman.cli import _positive_int, configure_host_devices  # stdlib only until called
+    from jaxmobman.apps.argtypes import positive_int
+    from jaxmobman.runtime.devices import configure_host_devices
 
     parser = argparse.ArgumentParser(prog="benchmarks/profile_sweep.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--controller", default="paper")
-    parser.add_argument("--n", type=_positive_int("--n"), default=128, help="scenarios on the device (default 128)")
-    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=500)
-    parser.add_argument("--repeats", type=_positive_int("--repeats"), default=3)
+    parser.add_argument("--n", type=positive_int("--n"), default=128, help="scenarios on the device (default 128)")
+    parser.add_argument("--horizon", type=positive_int("--horizon"), default=500)
+    parser.add_argument("--repeats", type=positive_int("--repeats"), default=3)
     parser.add_argument("--out", default="runs/profile_sweep.json")
     args = parser.parse_args(argv)
     if "xla_cpu_enable_xprof_traceme" not in os.environ.get("XLA_FLAGS", ""):

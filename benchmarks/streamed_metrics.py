@@ -4,7 +4,7 @@ by side in one process (``python benchmarks/streamed_metrics.py [--n 4096] [--ho
 
 Both programs are a sweep's chunk program of the default controller on the kinematic plant, split
 over every device as a sweep splits it: ``metrics.rollout_metrics`` (what ``jaxmobman sweep``
-runs) and ``scenario_metrics`` of the stored ``_rollout``. They run alternately, ``--repeats``
+runs) and ``scenario_metrics`` of the stored ``traced_rollout``. They run alternately, ``--repeats``
 times each over the same pre-drawn scenarios; the best and median rates are printed and written,
 compilation apart.
 """
@@ -22,13 +22,13 @@ if str(HERE.parent) not in sys.path:
 def run(n: int = 4096, horizon: int = 2000, chunk: int = 1024, repeats: int = 5, log=print) -> dict:
     import jaxmobman as jm
     from benchmarks import alternate, describe
-    from jaxmobman.closed_loop import _rollout
-    from jaxmobman.metrics import rollout_metrics, scenario_metrics
+    from jaxmobman.eval.metrics import rollout_metrics, scenario_metrics
+    from jaxmobman.sim.rollout import traced_rollout
 
     plant, controller = jm.KinematicPlant(), jm.PaperController()
     forms = {
         "streamed": (lambda sc, r, g: rollout_metrics(plant, controller, r, g, sc), None),
-        "stored": (lambda sc, r, g: scenario_metrics(r, _rollout(plant, controller, r, g, sc), sc.dt), None),
+        "stored": (lambda sc, r, g: scenario_metrics(r, traced_rollout(plant, controller, r, g, sc), sc.dt), None),
     }
     record, _ = alternate(forms, n, horizon, chunk, repeats)
     record["ratio_streamed_vs_stored"] = record["streamed_env_steps_per_s"] / record["stored_env_steps_per_s"]

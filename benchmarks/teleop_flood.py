@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     from teleop_helpers import RunningServer
 
     import jaxmobman as jm
-    from jaxmobman.teleop.server import TeleopServer
+    from jaxmobman.apps.teleop.server import TeleopServer
 
     server = TeleopServer(jm.KinematicPlant(), record_dir="/tmp/jaxmobman-flood", max_sessions=2, log=lambda s: None)
     with RunningServer(server) as rs:

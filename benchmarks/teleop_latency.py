@@ -40,7 +40,7 @@ def _plant(tier: str):
 def step_latency(tier: str, steps: int) -> dict:
     import numpy as np
 
-    from jaxmobman.teleop.session import LiveSession
+    from jaxmobman.apps.teleop.session import LiveSession
 
     session = LiveSession(_plant(tier))
     compile_s = session.warm_up()
@@ -70,7 +70,7 @@ def live_loop(tier: str, seconds: float, load: int) -> dict:
     import numpy as np
     from aiohttp import web
 
-    from jaxmobman.teleop.server import TeleopServer
+    from jaxmobman.apps.teleop.server import TeleopServer
 
     server = TeleopServer(_plant(tier), tier=tier, record_dir="/tmp/jaxmobman-bench-teleop", log=lambda s: None)
     server.warm_up()
@@ -143,8 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.steps < 10 or args.seconds <= 0 or args.load < 0:
         parser.error("--steps >= 10, --seconds > 0, --load >= 0 expected")
-    from jaxmobman._util import write_json
-    from jaxmobman.bench.throughput import _machine
+    from jaxmobman.apps.bench.throughput import machine_info
+    from jaxmobman.runtime.files import write_json
 
     record = {
         "benchmark": "teleop_latency",
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         "step": step_latency(args.tier, args.steps),
         "live_loop": live_loop(args.tier, args.seconds, 0),
         "live_loop_loaded": live_loop(args.tier, args.seconds, args.load) if args.load else None,
-        "machine": _machine(),
+        "machine": machine_info(),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     s = record["step"]
@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from jaxmobman.cli import configure_host_devices
+    from jaxmobman.runtime.devices import configure_host_devices
 
     configure_host_devices(1)
     sys.exit(main())

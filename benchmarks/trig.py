@@ -1,4 +1,4 @@
-"""The sweep program with ``jaxmobman.trig``'s sines and cosines against the C library's, side by side
+"""The sweep program with ``jaxmobman.core.trig``'s sines and cosines against the C library's, side by side
 in one process (``python benchmarks/trig.py [--n 2048] [--horizon 1000] [--chunk 1024] [--repeats 10]
 [--out FILE]``).
 
@@ -25,10 +25,10 @@ if str(HERE.parent) not in sys.path:
 
 @contextlib.contextmanager
 def c_library_trigonometry():
-    """Trace ``trig.sincos`` as ``jnp.sin`` and ``jnp.cos`` (the form before ``jaxmobman.trig``)."""
+    """Trace ``trig.sincos`` as ``jnp.sin`` and ``jnp.cos`` (the form before ``jaxmobman.core.trig``)."""
     import jax.numpy as jnp
 
-    from jaxmobman import trig
+    from jaxmobman.core import trig
 
     kept = trig._reduced
     trig._reduced = lambda x: (jnp.sin(x), jnp.cos(x))
@@ -43,7 +43,7 @@ def run(n: int = 2048, horizon: int = 1000, chunk: int = 1024, repeats: int = 10
 
     import jaxmobman as jm
     from benchmarks import alternate, describe
-    from jaxmobman.sweep import sweep_function
+    from jaxmobman.eval.sweep import sweep_function
 
     fn = sweep_function(jm.KinematicPlant(), jm.PaperController(), jm.GeneratorConfig().dt)
     forms = {"libm": (fn, c_library_trigonometry), "vectorised": (fn, None)}

@@ -4,9 +4,9 @@ paper's command certified by the QP, on the same robot, operators and obstacle f
     python experiments/compare_controllers.py --out runs/compare              # the full study
     python experiments/compare_controllers.py --out runs/compare --n 512 --factorial-n 0 --hard-n 0 --mujoco-n 0
 
-A thin wrapper of :mod:`jaxmobman.compare`. For every controller of ``--controllers``: a sweep of the
+A thin wrapper of :mod:`jaxmobman.studies.compare`. For every controller of ``--controllers``: a sweep of the
 same ``--n`` random scenarios (seed ``--seed``); the obstacle density x aggressiveness factorial
-(``--factorial-n`` a cell); the hard fields of :data:`jaxmobman.ablation.HARD_GENERATORS`
+(``--factorial-n`` a cell); the hard fields of :data:`jaxmobman.studies.ablation.HARD_GENERATORS`
 (``--hard-n`` each); ``--mujoco-n`` scenarios on the C MuJoCo tier; the tracking RMSE over the
 scenarios every controller succeeds on; each controller's typical failure replayed (gallery.png).
 Writes ``table.md``, ``results.json``, ``comparison.png``, ``gallery.png``, ``factorial.md``,
@@ -22,7 +22,7 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    from jaxmobman.compare import COMPARED
+    from jaxmobman.studies.compare import COMPARED
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/compare")
@@ -33,18 +33,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--factorial-n", type=int, default=1024, help="scenarios per factorial cell (0: skip)")
     parser.add_argument("--hard-n", type=int, default=1024, help="scenarios per hard field and controller (0: skip)")
     parser.add_argument("--mujoco-n", type=int, default=256, help="scenarios on the C MuJoCo tier (0: skip)")
+    parser.add_argument("--record", default=None, help="also write the rows as a stamped record (docs/records/)")
     args = parser.parse_args(argv)
     if args.n < 1 or args.horizon < 1 or min(args.factorial_n, args.hard_n, args.mujoco_n) < 0:
         parser.error("--n and --horizon must be >= 1; --factorial-n, --hard-n and --mujoco-n >= 0")
 
-    from jaxmobman.cli import configure_runtime
+    from jaxmobman.runtime.devices import configure_runtime
 
     configure_runtime()
     import matplotlib
 
     matplotlib.use("Agg")
-    from jaxmobman import ablation, compare, plots
-    from jaxmobman.scenario import GeneratorConfig
+    from jaxmobman.sim.scenario import GeneratorConfig
+    from jaxmobman.studies import ablation, compare
+    from jaxmobman.viz import plots
 
     try:
         forms = compare.controllers(tuple(s.strip() for s in args.controllers.split(",") if s.strip()))
@@ -58,6 +60,11 @@ def main(argv: list[str] | None = None) -> int:
     note = f"\n\nTracking RMSE, all succeed: over the {count} of {args.n} scenarios every controller succeeds on.\n"
     (out / "table.md").write_text(table + note)
     (out / "results.json").write_text(json.dumps({"rows": rows, "paired_rmse": paired, "paired_n": count}, indent=1))
+    if args.record:
+        from jaxmobman.runtime.provenance import write_record
+
+        data = {"n": args.n, "seed": args.seed, "horizon": args.horizon, "rows": rows, "paired_rmse": paired}
+        write_record(args.record, {**data, "paired_n": count}, "python experiments/compare_controllers.py", argv)
     plots.ablation_figure(rows, path=out / "comparison.png")
     compare.failure_gallery(out / "sweeps", forms, seed=args.seed, generator=generator, path=out / "gallery.png")
     print(table + note)

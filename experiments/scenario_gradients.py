@@ -5,11 +5,11 @@
 
 Computes, for ``--n`` training scenarios of ``--seed`` (the ``jaxmobman tune`` training set of that
 seed), each scenario's loss and its gradient with respect to the tuned log-gains, and reports
-(:func:`jaxmobman.tuning_study.gradient_spread`) how heavy-tailed their norms are, and how well a
+(:func:`jaxmobman.studies.gradient_spread.gradient_spread`) how heavy-tailed their norms are, and how well a
 minibatch of ``--batch-size`` points where the whole set does: for the gradient of the minibatch's
 mean loss and for the clipped mean (``jaxmobman tune --clip-scenarios Q``) at each quantile.
 ``--float64`` recomputes the same scenarios in float64 and reports how far the float32 gradients
-are from them (:func:`~jaxmobman.tuning_study.precision_gap`). Writes ``report.json`` and
+are from them (:func:`~jaxmobman.studies.gradient_spread.precision_gap`). Writes ``report.json`` and
 ``scenario_gradients.png``.
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from jaxmobman.cli import _positive_int
+from jaxmobman.apps.argtypes import positive_int
 
 
 def _quantiles(text: str) -> tuple[float, ...]:
@@ -37,11 +37,11 @@ def _quantiles(text: str) -> tuple[float, ...]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/scenario_gradients")
-    parser.add_argument("--n", type=_positive_int("--n"), default=256, help="scenarios (default 256)")
-    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=1000)
+    parser.add_argument("--n", type=positive_int("--n"), default=256, help="scenarios (default 256)")
+    parser.add_argument("--horizon", type=positive_int("--horizon"), default=1000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--parameters", default="all", help="as jaxmobman tune --parameters (default all)")
-    parser.add_argument("--batch-size", type=_positive_int("--batch-size"), default=32)
+    parser.add_argument("--batch-size", type=positive_int("--batch-size"), default=32)
     parser.add_argument("--quantiles", type=_quantiles, default=(0.5, 0.9), help="clip quantiles (0.5,0.9)")
     parser.add_argument("--gains", default=None, help="gains.json to differentiate at (default: the defaults)")
     parser.add_argument("--float64", action="store_true", help="also compute them in float64 and compare")
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.batch_size > args.n:
         parser.error(f"--batch-size = {args.batch_size}: expected <= --n = {args.n}")
 
-    from jaxmobman.cli import configure_runtime
+    from jaxmobman.runtime.devices import configure_runtime
 
     configure_runtime()
     import jax
@@ -57,12 +57,14 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from jaxmobman._util import write_json
-    from jaxmobman.control import Gains
-    from jaxmobman.robot import Robot
-    from jaxmobman.scenario import GeneratorConfig
-    from jaxmobman.tuning import Problem, all_parameters, check_parameters, consecutive_sets, gains_to_theta
-    from jaxmobman.tuning_study import format_spread, gradient_spread, precision_gap, scenario_gradients
+    from jaxmobman.model.gains import Gains
+    from jaxmobman.model.robot import Robot
+    from jaxmobman.runtime.files import write_json
+    from jaxmobman.sim.scenario import GeneratorConfig
+    from jaxmobman.studies.gradient_spread import format_spread, gradient_spread, precision_gap, scenario_gradients
+    from jaxmobman.tune.params import check_parameters, gains_to_theta
+    from jaxmobman.tune.problem import Problem, all_parameters
+    from jaxmobman.tune.runner import consecutive_sets
 
     robot, problem = Robot(), Problem()
     base = Gains() if args.gains is None else Gains.load(args.gains)

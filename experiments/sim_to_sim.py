@@ -2,7 +2,7 @@
 
     python experiments/sim_to_sim.py --out runs/sim_to_sim [--n 256] [--tiers kinematic,mujoco,mjx]
 
-A thin wrapper of :func:`jaxmobman.sim_to_sim.compare_tiers`: draws ``--n`` random scenarios of
+A thin wrapper of :func:`jaxmobman.eval.sim_to_sim.compare_tiers`: draws ``--n`` random scenarios of
 ``--horizon`` steps from ``--seed`` (the sweep's generator), runs them on every tier with the same
 gains, and writes ``report.json`` (rates side by side, end-effector deviation, lag, slip, timings)
 and ``dynamics_gap.png``.
@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--controller", default="paper", help="a name of jaxmobman.CONTROLLERS or module:attribute (default paper)"
     )
+    parser.add_argument("--record", default=None, help="also write the report as a stamped record (docs/records/)")
     args = parser.parse_args(argv)
     tiers = tuple(t.strip() for t in args.tiers.split(",") if t.strip())
     known = ("kinematic", "mjx", "mujoco")
@@ -38,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.n < 1 or args.horizon < 2:
         parser.error(f"--n {args.n} / --horizon {args.horizon}: expected n >= 1 and horizon >= 2")
 
-    from jaxmobman.cli import configure_runtime, configure_xla_for_mjx
+    from jaxmobman.runtime.devices import configure_runtime, configure_xla_for_mjx
 
     if "mjx" in tiers:
         configure_xla_for_mjx()
@@ -46,12 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     import jax
     import numpy as np
 
-    from jaxmobman._util import atomic_write
-    from jaxmobman.control import Gains
     from jaxmobman.controllers import controller_record, load_controller
-    from jaxmobman.plots import dynamics_gap_figure
-    from jaxmobman.scenario import GeneratorConfig, random_scenarios
-    from jaxmobman.sim_to_sim import compare_tiers, format_report
+    from jaxmobman.eval.sim_to_sim import compare_tiers, format_report
+    from jaxmobman.model.gains import Gains
+    from jaxmobman.runtime.files import atomic_write
+    from jaxmobman.sim.scenario import GeneratorConfig, random_scenarios
+    from jaxmobman.viz.plots import dynamics_gap_figure
 
     try:
         controller = load_controller(args.controller)
@@ -64,6 +65,12 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "report.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
+    if args.record:
+        from jaxmobman.runtime.provenance import write_record
+
+        write_record(
+            args.record, {"n": args.n, "horizon": args.horizon, **report}, "python experiments/sim_to_sim.py", argv
+        )
     curves = {f"{t}_deviation": arrays[t]["deviation"].astype(np.float32) for t in tiers if "deviation" in arrays[t]}
     atomic_write(out / "deviation.npz", lambda f: np.savez(f, time=arrays["time"], **curves))
     dynamics_gap_figure(report, arrays, scenarios, path=out / "dynamics_gap.png")

@@ -3,7 +3,7 @@
     python experiments/tune_compare.py --out runs/tune_compare
     python experiments/tune_compare.py --seeds 0 --iterations 120 --sets W,K,alpha_max   # one run
 
-A thin wrapper of :func:`jaxmobman.tuning_study.run_study`: for every seed, every gradient budget
+A thin wrapper of :func:`jaxmobman.studies.tuning_seeds.run_study`: for every seed, every gradient budget
 (``--iterations``) and every parameter set (``--sets``: ``W,K,alpha_max`` and ``all``, every
 continuous gain the controller reads), runs the methods (the gradient, with ``--clip-scenarios``
 its clipped form and with ``--switch-correction`` its switch-corrected form; the smoothed gradient,
@@ -24,25 +24,25 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-from jaxmobman.cli import _int_list, _positive_int
+from jaxmobman.apps.argtypes import int_list, positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/tune_compare")
-    parser.add_argument("--seeds", type=_int_list("--seeds"), default=(0, 1, 2), help="default 0,1,2")
-    parser.add_argument("--iterations", type=_int_list("--iterations"), default=(60, 150), help="gradient budgets")
+    parser.add_argument("--seeds", type=int_list("--seeds"), default=(0, 1, 2), help="default 0,1,2")
+    parser.add_argument("--iterations", type=int_list("--iterations"), default=(60, 150), help="gradient budgets")
     parser.add_argument(
         "--sets", default="W,K,alpha_max;all", help="parameter sets separated by ';' (default 'W,K,alpha_max;all')"
     )
     parser.add_argument("--controller", default="paper", help="the controller tuned (default paper)")
-    parser.add_argument("--batch-size", type=_positive_int("--batch-size"), default=32)
+    parser.add_argument("--batch-size", type=positive_int("--batch-size"), default=32)
     parser.add_argument("--budget-ratio", type=float, default=5.0, help="gradient-free rollouts / gradient rollouts")
-    parser.add_argument("--n-train", type=_positive_int("--n-train"), default=512)
-    parser.add_argument("--n-val", type=_positive_int("--n-val"), default=256)
-    parser.add_argument("--n-test", type=_positive_int("--n-test"), default=2048)
-    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=2000)
-    parser.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10)
+    parser.add_argument("--n-train", type=positive_int("--n-train"), default=512)
+    parser.add_argument("--n-val", type=positive_int("--n-val"), default=256)
+    parser.add_argument("--n-test", type=positive_int("--n-test"), default=2048)
+    parser.add_argument("--horizon", type=positive_int("--horizon"), default=2000)
+    parser.add_argument("--validate-every", type=positive_int("--validate-every"), default=10)
     parser.add_argument(
         "--clip-scenarios",
         type=float,
@@ -68,29 +68,30 @@ def main(argv: list[str] | None = None) -> int:
         if not 0 <= value <= 1:
             parser.error(f"--{flag.replace('_', '-')} = {value}: expected 0 (off) or a quantile in (0, 1]")
 
-    from jaxmobman.tuning_study import check_study
+    from jaxmobman.studies.tuning_seeds import check_study
 
     try:
         check_study(args.seeds, args.iterations)
     except ValueError as exc:
         parser.error(f"--{exc}")
 
-    from jaxmobman.cli import configure_runtime
+    from jaxmobman.runtime.devices import configure_runtime
 
     configure_runtime()
-    from jaxmobman import tuning
     from jaxmobman.controllers import make_controller
-    from jaxmobman.tuning_study import format_study, run_study
+    from jaxmobman.studies.tuning_seeds import format_study, run_study
+    from jaxmobman.tune.params import check_parameters
+    from jaxmobman.tune.problem import Problem, all_parameters
 
     try:
-        problem = tuning.Problem(exact=make_controller(args.controller))
+        problem = Problem(exact=make_controller(args.controller))
     except ValueError as exc:
         parser.error(f"--controller: {exc}")
     sets = {}
     for text in (t.strip() for t in args.sets.split(";") if t.strip()):
-        names = tuning.all_parameters(problem) if text == "all" else tuple(p.strip() for p in text.split(","))
+        names = all_parameters(problem) if text == "all" else tuple(p.strip() for p in text.split(","))
         try:
-            sets[text] = tuning.check_parameters(names)
+            sets[text] = check_parameters(names)
         except ValueError as exc:
             parser.error(f"--sets: {exc}")
     try:

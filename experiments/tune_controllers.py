@@ -2,7 +2,7 @@
 
     python experiments/tune_controllers.py --out runs/tune_controllers
 
-A thin wrapper of :func:`jaxmobman.tuning_study.tune_controllers`: on one scenario distribution
+A thin wrapper of :func:`jaxmobman.studies.transfer.tune_controllers`: on one scenario distribution
 (default: corridors, aggressiveness 1.0, 10 s, where the defaults fail now and then), tunes each
 controller's gains (``--parameters all``: every continuous gain it reads) on a training set by
 gradients through whole rollouts (the QP controllers through their unrolled interior-point
@@ -35,7 +35,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from jaxmobman.cli import _checked, _int_list, _non_negative_float, _positive_int
+from jaxmobman.apps.argtypes import checked, int_list, non_negative_float, positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,33 +43,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="runs/tune_controllers")
     parser.add_argument("--controllers", default="paper,paper-2006,qp,paper-qp")
     parser.add_argument("--parameters", default="all", help="fields of Gains, comma-separated, or 'all'")
-    parser.add_argument("--iterations", type=_positive_int("--iterations"), default=60)
-    parser.add_argument("--batch-size", type=_positive_int("--batch-size"), default=32)
-    parser.add_argument("--n-train", type=_positive_int("--n-train"), default=256)
-    parser.add_argument("--n-val", type=_positive_int("--n-val"), default=128)
-    parser.add_argument("--n-test", type=_positive_int("--n-test"), default=1024)
-    parser.add_argument("--n-mujoco", type=_positive_int("--n-mujoco"), default=256)
-    parser.add_argument("--horizon", type=_positive_int("--horizon"), default=1000)
+    parser.add_argument("--iterations", type=positive_int("--iterations"), default=60)
+    parser.add_argument("--batch-size", type=positive_int("--batch-size"), default=32)
+    parser.add_argument("--n-train", type=positive_int("--n-train"), default=256)
+    parser.add_argument("--n-val", type=positive_int("--n-val"), default=128)
+    parser.add_argument("--n-test", type=positive_int("--n-test"), default=1024)
+    parser.add_argument("--n-mujoco", type=positive_int("--n-mujoco"), default=256)
+    parser.add_argument("--horizon", type=positive_int("--horizon"), default=1000)
     parser.add_argument("--layout", default="corridor")
     parser.add_argument("--aggressiveness", type=float, default=1.0)
     parser.add_argument("--seed", type=int, default=None, help="default 0")
     parser.add_argument(
         "--seeds",
-        type=_int_list("--seeds"),
+        type=int_list("--seeds"),
         default=None,
         help="several seeds instead of --seed: each into OUT/seed<s>/, pooled into OUT/controllers_seeds.json",
     )
-    parser.add_argument("--validate-every", type=_positive_int("--validate-every"), default=10)
+    parser.add_argument("--validate-every", type=positive_int("--validate-every"), default=10)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
         "--w-tolerance",
-        type=_non_negative_float("--w-tolerance"),
+        type=non_negative_float("--w-tolerance"),
         default=0.0,
         help="weight of the loss's 5 cm tracking-tolerance hinge (default 0)",
     )
     parser.add_argument(
         "--mujoco-iterations",
-        type=_checked("--mujoco-iterations", int, lambda v: v >= 0, "an integer >= 0"),
+        type=checked("--mujoco-iterations", int, lambda v: v >= 0, "an integer >= 0"),
         default=0,
         help="then CMA-ES generations on C MuJoCo rollouts from the kinematic-tuned gains (default 0: none)",
     )
@@ -78,13 +78,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--mujoco-sigma",
-        type=_checked("--mujoco-sigma", float, lambda v: 0 < v < 10, "a step in (0, 10) on the log-gains"),
+        type=checked("--mujoco-sigma", float, lambda v: 0 < v < 10, "a step in (0, 10) on the log-gains"),
         default=0.1,
         help="CMA-ES's initial step on the log-gains there (default 0.1)",
     )
     parser.add_argument(
         "--mujoco-w-saturation",
-        type=_non_negative_float("--mujoco-w-saturation"),
+        type=non_negative_float("--mujoco-w-saturation"),
         default=20.0,
         help="weight of the torque-saturated fraction of steps in the loss there (default 20)",
     )
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--batch-size = {args.batch_size}: expected <= --n-train = {args.n_train}")
     seed = 0 if args.seed is None else args.seed
     if args.seeds is not None:
-        from jaxmobman.tuning_study import check_distinct
+        from jaxmobman.studies.common import check_distinct
 
         if args.pareto:
             parser.error("--seeds: expected a single --seed with --pareto")
@@ -106,20 +106,20 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             parser.error(f"--{exc}")
 
-    from jaxmobman.cli import configure_runtime
+    from jaxmobman.runtime.devices import configure_runtime
 
     configure_runtime()
-    from jaxmobman import tuning
     from jaxmobman.controllers import CONTROLLERS
-    from jaxmobman.scenario import GeneratorConfig
-    from jaxmobman.tuning_study import (
+    from jaxmobman.sim.scenario import GeneratorConfig
+    from jaxmobman.studies.pareto import format_pareto, pareto_fronts
+    from jaxmobman.studies.transfer import (
         format_controllers,
         format_controllers_seeds,
-        format_pareto,
-        pareto_fronts,
         tune_controllers,
         tune_controllers_seeds,
     )
+    from jaxmobman.tune.loss import LossConfig
+    from jaxmobman.tune.params import check_parameters
 
     names = tuple(n.strip() for n in args.controllers.split(",") if n.strip())
     unknown = [n for n in names if n not in CONTROLLERS]
@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def fields(flag: str, text: str) -> tuple[str, ...]:
         try:
-            return tuning.check_parameters(tuple(p.strip() for p in text.split(",") if p.strip()))
+            return check_parameters(tuple(p.strip() for p in text.split(",") if p.strip()))
         except ValueError as exc:
             parser.error(f"{flag}: {exc}")
 
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         generator = GeneratorConfig(horizon=args.horizon, layout=args.layout, aggressiveness=args.aggressiveness)
     except ValueError as exc:
         parser.error(str(exc))
-    loss = tuning.LossConfig(w_tolerance=args.w_tolerance)  # checked by its argparse type
+    loss = LossConfig(w_tolerance=args.w_tolerance)  # checked by its argparse type
     common = dict(
         controllers=names,
         generator=generator,

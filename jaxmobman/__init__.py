@@ -5,12 +5,14 @@ Data flow: robot + scenario -> controller -> plant -> rollout -> metrics -> loss
 """
 
 from jaxmobman import constraints, controllers
-from jaxmobman.arbitration import ArbitrationState
-from jaxmobman.closed_loop import Trajectory, batch_rollout, map_chunks, rollout
-from jaxmobman.control import ControllerState, ControlOutput, Gains, alpha_scale
+from jaxmobman._version import __version__
+from jaxmobman.constraints.names import CONSTRAINTS
 from jaxmobman.controllers import CONTROLLERS, Controller, PaperQP, WholeBodyQP, load_controller, make_controller
 from jaxmobman.controllers.paper import FIXES, PaperController
-from jaxmobman.kinematics import (
+from jaxmobman.controllers.state import ControllerState, ControlOutput
+from jaxmobman.model.arbitration import ArbitrationState
+from jaxmobman.model.gains import Gains
+from jaxmobman.model.kinematics import (
     end_effector,
     input_matrix,
     jacobian,
@@ -19,10 +21,12 @@ from jaxmobman.kinematics import (
     redundant_solution,
     weighted_pinv,
 )
+from jaxmobman.model.law import alpha_scale
+from jaxmobman.model.robot import Robot
 from jaxmobman.plants import KinematicPlant, Plant, PlantOutput, PlantState
-from jaxmobman.potentials import CONSTRAINTS
-from jaxmobman.robot import Robot
-from jaxmobman.scenario import (
+from jaxmobman.sim.batching import map_chunks
+from jaxmobman.sim.rollout import Trajectory, batch_rollout, rollout
+from jaxmobman.sim.scenario import (
     GeneratorConfig,
     Scenario,
     ScenarioError,
@@ -32,8 +36,6 @@ from jaxmobman.scenario import (
     save_scenarios,
     validate_scenarios,
 )
-
-__version__ = "0.1.0"
 
 #: The dynamics tier's plants, imported on first use (they load MuJoCo and MJX).
 _LAZY = {"MJXPlant": "jaxmobman.plants", "MujocoPlant": "jaxmobman.plants"}

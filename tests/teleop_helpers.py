@@ -4,7 +4,7 @@ import asyncio
 import socket
 import threading
 
-from jaxmobman.teleop.server import TeleopServer
+from jaxmobman.apps.teleop.server import TeleopServer
 
 
 def _free_port() -> int:
@@ -61,7 +61,7 @@ class RunningServer(RunningApp):
 
 
 class StartedServer(RunningServer):
-    """A TeleopServer started as ``jaxmobman teleop`` starts it (:func:`jaxmobman.teleop.server.start`:
+    """A TeleopServer started as ``jaxmobman teleop`` starts it (:func:`jaxmobman.apps.teleop.server.start`:
     its timeouts, any host, port 0 for a free one), in a thread with its own event loop."""
 
     def __init__(self, server: TeleopServer, host: str = "127.0.0.1", port: int = 0, **options):
@@ -69,7 +69,7 @@ class StartedServer(RunningServer):
         self.host, self.port, self.options = host, port, options
 
     def _run(self):
-        from jaxmobman.teleop.server import start
+        from jaxmobman.apps.teleop.server import start
 
         self.loop = asyncio.new_event_loop()
         asyncio.set_event_loop(self.loop)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman.bench import numpy_controller as nc
-from jaxmobman.scenario import GeneratorConfig
+from jaxmobman.apps.bench import numpy_controller as nc
+from jaxmobman.sim.scenario import GeneratorConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -55,7 +55,7 @@ def _run_installed(installed, cwd, args):
 
     env = {**os.environ, "PYTHONPATH": str(installed)}
     # The console command's own entry (main, then a quick exit): its output must still come out whole.
-    code = "import jaxmobman; print(jaxmobman.__file__); jaxmobman.cli.entry()"
+    code = "import jaxmobman; print(jaxmobman.__file__); jaxmobman.apps.cli.entry()"
     run = subprocess.run(
         [sys.executable, "-c", "import jaxmobman.cli; " + code, *args], cwd=cwd, env=env, capture_output=True, text=True
     )
@@ -64,16 +64,18 @@ def _run_installed(installed, cwd, args):
     return run
 
 
+@pytest.mark.packaging
 def test_a_normal_install_runs_a_sweep_and_ships_its_files(installed, tmp_path):
     run = _run_installed(
         installed, tmp_path, ["sweep", "--n", "4", "--horizon", "20", "--out", str(tmp_path / "sweep")]
     )
     assert "success rate" in run.stdout and "summary.json" in run.stdout  # all of it, through the quick exit
     assert json.loads((tmp_path / "sweep" / "summary.json").read_text())["n"] == 4
-    shipped = {p.name for p in (installed / "jaxmobman" / "teleop" / "static").iterdir()}
-    assert shipped == {p.name for p in (ROOT / "jaxmobman" / "teleop" / "static").iterdir()}  # the live page
+    shipped = {p.name for p in (installed / "jaxmobman" / "apps" / "teleop" / "static").iterdir()}
+    assert shipped == {p.name for p in (ROOT / "jaxmobman" / "apps" / "teleop" / "static").iterdir()}  # the live page
 
 
+@pytest.mark.packaging
 @pytest.mark.slow  # about 75 s: the bench compiles the sweep program of every controller
 def test_bench_runs_from_a_normal_install_and_writes_a_record_with_its_ratios(installed, tmp_path):
     out = tmp_path / "bench.json"

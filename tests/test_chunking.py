@@ -2,7 +2,7 @@
 
 
 def test_default_chunk_is_small_on_cpu_and_large_on_an_accelerator(monkeypatch):
-    from jaxmobman import closed_loop
+    from jaxmobman.sim import batching as closed_loop
 
     # The CPU backend of these tests: a kinematic sweep streams its metrics, so its chunk is wide
     # at every horizon; the dynamics tiers keep the narrow chunk.
@@ -10,7 +10,7 @@ def test_default_chunk_is_small_on_cpu_and_large_on_an_accelerator(monkeypatch):
     for tier in ("mjx", "mujoco"):
         assert closed_loop.default_chunk_size(tier=tier) == closed_loop.DEFAULT_CHUNK["cpu"] == 256
     # Never wider than the sweep (rounded up to the devices): the rest would be padding.
-    assert closed_loop.default_chunk_size(n=100) == closed_loop._round_chunk(100)
+    assert closed_loop.default_chunk_size(n=100) == closed_loop.round_chunk(100)
     assert closed_loop.default_chunk_size(n=5000) == 1024
     monkeypatch.setattr(closed_loop.jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(closed_loop.jax, "local_device_count", lambda: 2)

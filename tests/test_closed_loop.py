@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman.closed_loop import _rollout_jit, map_chunks
-from jaxmobman.metrics import BLOCK_STEPS, rollout_metrics, scenario_metrics, summarize, wilson_interval
+from jaxmobman.eval.metrics import BLOCK_STEPS, rollout_metrics, scenario_metrics, summarize, wilson_interval
+from jaxmobman.sim.batching import map_chunks
+from jaxmobman.sim.rollout import rollout_jit
 
 PLANT, CTRL = jm.KinematicPlant(), jm.PaperController()
 
@@ -28,9 +29,9 @@ def test_rollout_does_not_recompile_for_new_values():
     robot, gains = jm.Robot(), jm.Gains()
     a, b = small_batch(2)[0], small_batch(2, seed=5)[1]
     jm.rollout(PLANT, CTRL, robot, gains, a)
-    before = _rollout_jit._cache_size()
+    before = rollout_jit._cache_size()
     jm.rollout(PLANT, CTRL, robot, gains.replace(W=(3.0, 3.0)), b)
-    assert _rollout_jit._cache_size() == before
+    assert rollout_jit._cache_size() == before
 
 
 def test_batch_rollout_equals_single_rollouts():
@@ -97,7 +98,7 @@ def test_paper_mission_avoids_obstacles_with_commands_within_limits(form):
     m = scenario_metrics(robot, traj, sc.dt)
     assert float(m.min_clearance) > 0.0
     assert float(m.max_abs_u_ratio) <= 1.0 + 1e-5
-    from jaxmobman.plots import active_spans
+    from jaxmobman.viz.plots import active_spans
 
     spans = active_spans(np.asarray(traj.active), 0)
     assert len(spans) >= 3
@@ -148,7 +149,7 @@ def test_metrics_of_blocks_combine_into_the_metrics_of_the_whole_run_exactly(rng
     """The reductions rollout_metrics streams, block by block of BLOCK_STEPS rows (and a shorter
     last one), combine into scenario_metrics of the whole run bit for bit: extremes, counts,
     the commands' changes across block edges and the pairwise sums (alpha's, order-sensitive)."""
-    from jaxmobman.metrics import _finish, _partial
+    from jaxmobman.eval.metrics import finish_metrics, partial_metrics
 
     robot = jm.Robot()
     traj = _random_rows(rng, steps)
@@ -156,9 +157,9 @@ def test_metrics_of_blocks_combine_into_the_metrics_of_the_whole_run_exactly(rng
     parts, prev = [], (np.zeros(4, np.float32), np.zeros(4, np.float32))
     for start in range(0, steps, BLOCK_STEPS):
         rows = jax.tree.map(lambda x, start=start: x[start : start + BLOCK_STEPS], traj)
-        parts.append(_partial(robot, rows, *prev, 0.01))
+        parts.append(partial_metrics(robot, rows, *prev, 0.01))
         prev = (rows.u_cmd[-1], rows.u_applied[-1])
-    blocked = jax.jit(_finish, static_argnums=1)(jax.tree.map(lambda *xs: np.stack(xs), *parts), steps)
+    blocked = jax.jit(finish_metrics, static_argnums=1)(jax.tree.map(lambda *xs: np.stack(xs), *parts), steps)
     for name, a, b in zip(whole._fields, whole, blocked):
         np.testing.assert_array_equal(a, b, err_msg=name)
     # A wrong combination would show: the pairwise sum of alpha is not the running sum.

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from cli_helpers import finish, start
 
-from jaxmobman.sweep import load_sweep
+from jaxmobman.eval.sweep import load_sweep
 
 SWEEP = ["sweep", "--n", "16", "--horizon", "60", "--seed", "2", "--no-progress"]
 
@@ -66,16 +66,16 @@ def test_a_traced_program_is_kept_and_loaded_without_tracing_again(tmp_path, mon
     import jax
 
     import jaxmobman as jm
-    from jaxmobman import program_cache
-    from jaxmobman.closed_loop import _batched
-    from jaxmobman.metrics import Metrics
-    from jaxmobman.sweep import sweep_function
+    from jaxmobman.eval.metrics import Metrics
+    from jaxmobman.eval.sweep import sweep_function
+    from jaxmobman.runtime import program_cache
+    from jaxmobman.sim.batching import vmap_chunk
 
     monkeypatch.setattr(program_cache, "folder", lambda: tmp_path / program_cache.FOLDER)
     robot, gains, config = jm.Robot(), jm.Gains(), jm.GeneratorConfig(horizon=30)
     static = (jm.KinematicPlant(), jm.PaperController(), config.dt)
     args = (jm.random_scenarios(jax.random.key(3), 4, config, robot), robot, gains)
-    fn = _batched(sweep_function(*static), 2)
+    fn = vmap_chunk(sweep_function(*static), 2)
     tree = jax.tree.structure(Metrics(*([0] * len(Metrics._fields))))
     first = program_cache.load_or_export("sweep", static, fn, args, tree)(*args)
     (entry,) = (tmp_path / program_cache.FOLDER).iterdir()
@@ -105,7 +105,7 @@ def test_a_traced_program_is_kept_and_loaded_without_tracing_again(tmp_path, mon
 
 def test_a_configuration_is_described_exactly_or_not_at_all():
     import jaxmobman as jm
-    from jaxmobman.program_cache import describe
+    from jaxmobman.runtime.program_cache import describe
 
     assert describe(jm.Robot()) == describe(jm.Robot())
     nudged = jm.Robot(link_lengths=(0.5, 0.4 + 1e-7))  # beyond what an array's repr prints
@@ -135,19 +135,20 @@ def test_the_tuning_validation_program_is_kept_and_gives_the_traced_bits(tmp_pat
     import jax
 
     import jaxmobman as jm
-    from jaxmobman import program_cache
-    from jaxmobman import tuning as tu
+    from jaxmobman.runtime import program_cache
+    from jaxmobman.tune import loss as tune_loss
+    from jaxmobman.tune import problem as tune_problem
 
     robot, gains = jm.Robot(), jm.Gains()
     scenarios = jm.random_scenarios(jax.random.key(5), 6, jm.GeneratorConfig(horizon=40), robot)
-    problem = tu.Problem(loss=tu.LossConfig(w_speed=0.7))  # a problem no other test evaluates
-    traced, traced_metrics = tu.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
+    problem = tune_problem.Problem(loss=tune_loss.LossConfig(w_speed=0.7))  # a problem no other test evaluates
+    traced, traced_metrics = tune_problem.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
     monkeypatch.setattr(program_cache, "folder", lambda: tmp_path / program_cache.FOLDER)
-    kept, kept_metrics = tu.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
+    kept, kept_metrics = tune_problem.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
     assert [p.name.split("-")[0] for p in (tmp_path / program_cache.FOLDER).iterdir()] == ["validation"]
     program_cache._LOADED.clear()  # as in a new process
     exports = _count_exports(monkeypatch)
-    loaded, loaded_metrics = tu.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
+    loaded, loaded_metrics = tune_problem.evaluate_with_metrics(problem, robot, gains, scenarios, chunk_size=4)
     assert exports == []  # loaded, not traced
     assert traced == kept == loaded
     for field in traced_metrics._fields:
@@ -161,19 +162,21 @@ def test_the_tuning_gradient_program_is_kept_and_gives_the_traced_bits(tmp_path,
     import jax
 
     import jaxmobman as jm
-    from jaxmobman import program_cache
-    from jaxmobman import tuning as tu
+    from jaxmobman.runtime import program_cache
+    from jaxmobman.tune import loss as tune_loss
+    from jaxmobman.tune import params as tune_params
+    from jaxmobman.tune import problem as tune_problem
 
     robot, base = jm.Robot(), jm.Gains()
     scenarios = jm.random_scenarios(jax.random.key(6), 4, jm.GeneratorConfig(horizon=30), robot)
-    problem = tu.Problem(loss=tu.LossConfig(w_speed=0.7))
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
-    traced = tu.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
+    problem = tune_problem.Problem(loss=tune_loss.LossConfig(w_speed=0.7))
+    theta = tune_params.gains_to_theta(base, tune_params.DEFAULT_PARAMETERS)
+    traced = tune_problem.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
     monkeypatch.setattr(program_cache, "folder", lambda: tmp_path / program_cache.FOLDER)
-    kept = tu.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
+    kept = tune_problem.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
     program_cache._LOADED.clear()
     exports = _count_exports(monkeypatch)
-    loaded = tu.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
+    loaded = tune_problem.split_loss_and_grad(problem, robot, base, theta, scenarios, 2)
     assert exports == []
     for a, b, c in zip(jax.tree.leaves(traced), jax.tree.leaves(kept), jax.tree.leaves(loaded)):
         np.testing.assert_array_equal(a, b)

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman.control import FIXES, acceleration_alpha, tangential_command
-from jaxmobman.metrics import scenario_metrics
-from jaxmobman.potentials import PotentialParams, arm_manipulability, indicators, potentials
+from jaxmobman.constraints.reference import PotentialParams, arm_manipulability, indicators, potentials
+from jaxmobman.controllers.paper import FIXES
+from jaxmobman.eval.metrics import scenario_metrics
+from jaxmobman.model.law import acceleration_alpha, tangential_command
 
 PLANT = jm.KinematicPlant()
 

@@ -10,8 +10,8 @@ from user import wall  # a user's constraint, defined outside the package (tests
 import jaxmobman as jm
 from jaxmobman import constraints
 from jaxmobman.constraints import JointLimitConstraint, ManipulabilityConstraint, ObstacleConstraint, make_context
+from jaxmobman.constraints.reference import PotentialParams, arm_manipulability, potentials
 from jaxmobman.controllers.paper import ReferenceController
-from jaxmobman.potentials import PotentialParams, arm_manipulability, potentials
 
 EVERY_CONSTRAINT = [
     ObstacleConstraint(),
@@ -56,7 +56,7 @@ def test_every_constraint_hand_gradient_matches_autodiff(x64, rng, constraint):
 
 @pytest.mark.parametrize("barrier", [True, False], ids=["barrier", "bowl"])
 def test_builtin_potentials_and_context_match_the_reference_functions(x64, rng, barrier):
-    """The constraints' scalar potentials against :func:`jaxmobman.potentials.potentials`, written
+    """The constraints' scalar potentials against :func:`jaxmobman.constraints.reference.potentials`, written
     independently with matrices (J̄ J̄ᵀ, norms)."""
     robot, gains = jm.Robot(arm_mount=(0.2, -0.05)), jm.Gains(joint_influence=0.55)
     items = (ObstacleConstraint(), JointLimitConstraint(0, barrier=barrier), JointLimitConstraint(1, barrier=barrier))
@@ -131,13 +131,3 @@ def test_constraint_sets_and_priorities_are_checked_by_name():
     jm.WholeBodyQP(constraints=(NoPotential(), ManipulabilityConstraint()))  # a QP needs no potential...
     with pytest.raises(ValueError, match="no method 'gradient'"):
         jm.WholeBodyQP(constraints=(ManipulabilityConstraint(), NoPotential()))  # ...but its default one does
-
-
-def test_the_paper_controller_is_importable_from_its_old_home():
-    from jaxmobman import control
-    from jaxmobman.controllers import paper
-
-    assert control.PaperController is paper.PaperController is jm.PaperController
-    assert control.ReferenceController is ReferenceController and control.FIXES is jm.FIXES
-    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
-        control.Nope  # noqa: B018

@@ -5,9 +5,10 @@ import pytest
 from jax.test_util import check_grads
 
 import jaxmobman as jm
-from jaxmobman import arbitration, setpoint
-from jaxmobman.control import alpha_scale
-from jaxmobman.potentials import MANIPULABILITY, OBSTACLE, potentials
+from jaxmobman.constraints.names import MANIPULABILITY, N_CONSTRAINTS, OBSTACLE
+from jaxmobman.constraints.reference import potential_params, potentials
+from jaxmobman.model import arbitration, setpoint
+from jaxmobman.model.law import alpha_scale
 
 CTRL = jm.PaperController()
 STEP = jax.jit(CTRL.step)  # for tests that run many steps (eager, each primitive compiles apart)
@@ -51,7 +52,7 @@ def test_redundancy_term_does_not_increase_active_potential(x64, obstacle):
     for _ in range(80):
         state, out = STEP(robot, gains, state, q, jnp.zeros(2), obstacles, mask, 0.01)
     assert int(out.active) == OBSTACLE and float(out.beta) == 1.0
-    grad = jax.grad(lambda x: out.weights @ potentials(robot, x, obstacles, mask, gains.potential_params()))(q)
+    grad = jax.grad(lambda x: out.weights @ potentials(robot, x, obstacles, mask, potential_params(gains)))(q)
     p_dot = grad @ jm.input_matrix(robot, q) @ out.u_red
     assert float(p_dot) < 0.0
     # And the null-space term alone does not move the end-effector.
@@ -140,7 +141,7 @@ def test_check_grads_controller_step(x64):
 def test_arbitration_hysteresis_priority_and_single_active():
     on = jnp.asarray([0.35, 0.35, 0.35, 0.05])
     off = jnp.asarray([0.45, 0.5, 0.5, 0.1])
-    state = arbitration.init()
+    state = arbitration.init(n=N_CONSTRAINTS)
     far = jnp.asarray([1.0, 1.0, 1.0, 1.0])
     state = arbitration.step(state, far, on, off, 0.01, jnp.asarray(0.5))
     assert int(state.active) == MANIPULABILITY
@@ -159,7 +160,7 @@ def test_arbitration_hysteresis_priority_and_single_active():
     weights = arbitration.blend_weights(state)
     assert float(jnp.sum(weights)) == pytest.approx(1.0)
     # A reversed priority makes the joint limit win over the obstacle.
-    st = arbitration.init()
+    st = arbitration.init(n=N_CONSTRAINTS)
     st = arbitration.step(st, far.at[0].set(0.1).at[1].set(0.1), on, off, 0.01, jnp.asarray(0.5), (1, 0, 2, 3))
     assert int(st.active) == 1
 
@@ -167,7 +168,7 @@ def test_arbitration_hysteresis_priority_and_single_active():
 def test_beta_cubed_blend_is_continuous_at_both_ends():
     on = jnp.asarray([0.35, 0.35, 0.35, 0.05])
     off = jnp.asarray([0.45, 0.5, 0.5, 0.1])
-    state = arbitration.init()
+    state = arbitration.init(n=N_CONSTRAINTS)
     ind = jnp.asarray([1.0, 1.0, 1.0, 1.0])
     weights = [arbitration.blend_weights(state)]
     schedule = [0.3] * 60 + [0.6] * 30 + [0.3] * 80

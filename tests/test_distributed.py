@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from cli_helpers import finish, start
 
-from jaxmobman.sweep import load_sweep
+from jaxmobman.eval.sweep import load_sweep
 
 ONE_DEVICE = {"JAXMOBMAN_HOST_DEVICES": "1"}
 SWEEP = ["sweep", "--n", "40", "--horizon", "120", "--seed", "9", "--chunk-size", "8", "--no-progress"]

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman.cli import main as cli_main
-from jaxmobman.closed_loop import _rollout, batch_rollout
+from jaxmobman.apps.cli import main as cli_main
+from jaxmobman.eval.sim_to_sim import compare_tiers, platform_slip
+from jaxmobman.eval.sweep import sweep_function
 from jaxmobman.plants import MJXPlant, MujocoPlant
-from jaxmobman.scenario import GeneratorConfig, random_scenarios
-from jaxmobman.sim_to_sim import compare_tiers, platform_slip
-from jaxmobman.sweep import sweep_function
+from jaxmobman.sim.rollout import batch_rollout, traced_rollout
+from jaxmobman.sim.scenario import GeneratorConfig, random_scenarios
 
 ROBOT = jm.Robot()
 # One batch shape for every closed-loop MJX test, so they share one compiled program.
@@ -90,6 +90,7 @@ def test_equal_wheel_speeds_drive_straight_and_opposite_ones_turn_at_the_kinemat
     assert np.hypot(q[2], q[3]) < 0.03  # in place
 
 
+@pytest.mark.mjx
 def test_on_slow_scenarios_the_end_effector_paths_of_all_tiers_agree(trajectories):
     kin = trajectories["kinematic"]
     for tier in ("mjx", "mujoco"):
@@ -102,6 +103,7 @@ def test_on_slow_scenarios_the_end_effector_paths_of_all_tiers_agree(trajectorie
         assert dev.mean() < 0.003, (tier, dev.mean())
 
 
+@pytest.mark.mjx
 def test_the_c_mujoco_and_mjx_tiers_give_the_same_trajectories(trajectories):
     mjx_traj, c_traj = trajectories["mjx"], trajectories["mujoco"]
     dev = np.linalg.norm(mjx_traj.xi - c_traj.xi, axis=-1)
@@ -193,7 +195,7 @@ def test_sweep_cli_runs_the_dynamics_tiers(tmp_path, tier):
 def _tracking_loss_fn(plant, scenario):
     def loss(W):
         gains = dataclasses.replace(jm.Gains(), W=W)
-        traj = _rollout(plant, jm.PaperController(), ROBOT, gains, scenario)
+        traj = traced_rollout(plant, jm.PaperController(), ROBOT, gains, scenario)
         return jnp.mean(jnp.sum((traj.xi_ref - traj.xi) ** 2, axis=-1))
 
     return loss

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman._util import ordered_sum
 from jaxmobman.controllers.paper import ReferenceController
-from jaxmobman.kinematics import arm_terms, jbar_columns, weighted_pinv_rows
-from jaxmobman.scenario import GeneratorConfig
-from jaxmobman.sweep import load_sweep
+from jaxmobman.core.numerics import ordered_sum
+from jaxmobman.eval.sweep import load_sweep
+from jaxmobman.model.kinematics import arm_terms, jbar_columns, weighted_pinv_rows
+from jaxmobman.sim.scenario import GeneratorConfig
 
 PLANT = jm.KinematicPlant()
 

@@ -1,6 +1,6 @@
 """A tuning folder is data: resuming one that was sent to you runs none of its author's code.
 
-The checkpoint is an .npz of arrays and a JSON document (jaxmobman.tuning_checkpoint); a pickled
+The checkpoint is an .npz of arrays and a JSON document (jaxmobman.tune.checkpoint); a pickled
 one, what earlier versions wrote, is refused unopened; a crafted or damaged .npz is refused in
 one line naming the file, before any scenario is drawn."""
 
@@ -12,10 +12,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from jaxmobman import tuning as tu
-from jaxmobman import tuning_checkpoint
-from jaxmobman.cli import main
-from jaxmobman.safe_files import npz_bytes, read_npz
+from jaxmobman.apps.cli import main
+from jaxmobman.runtime.safe_files import npz_bytes, read_npz
+from jaxmobman.tune import checkpoint as tuning_checkpoint
+from jaxmobman.tune import runner as tune_runner
 
 FLAGS = ["--iterations", "2", "--n-train", "4", "--n-val", "4", "--n-test", "4", "--batch-size", "2"]
 FLAGS += ["--horizon", "50", "--validate-every", "1", "--no-progress", "--method", "random", "--popsize", "2"]
@@ -38,7 +38,9 @@ def _resume(tmp_path, capsys, monkeypatch, early=True):
     if it drew scenarios (the file checks come first; a leaf's shape is checked against the
     method's own template, built when its loop starts)."""
     if early:
-        monkeypatch.setattr(tu, "scenario_sets", lambda *a, **k: pytest.fail("scenarios were drawn before the check"))
+        monkeypatch.setattr(
+            tune_runner, "scenario_sets", lambda *a, **k: pytest.fail("scenarios were drawn before the check")
+        )
     with pytest.raises(SystemExit) as info:
         main(["tune", "--out", str(tmp_path / "run"), "--resume", *FLAGS])
     return info.value.code, capsys.readouterr().err

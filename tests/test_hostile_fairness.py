@@ -14,8 +14,8 @@ from teleop_helpers import RunningServer
 from test_teleop import _recv
 
 import jaxmobman as jm
-from jaxmobman.teleop.rate_limit import FrameBudget
-from jaxmobman.teleop.server import TeleopServer
+from jaxmobman.apps.teleop.rate_limit import FrameBudget
+from jaxmobman.apps.teleop.server import TeleopServer
 
 FLOOD = str(Path(__file__).with_name("flood_client.py"))
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman import scenario as scenario_module
-from jaxmobman.cli import main
+from jaxmobman.apps.cli import main
+from jaxmobman.sim import scenario as scenario_module
 
 
 def _valid(n=4, t=50, k=3):

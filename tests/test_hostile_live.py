@@ -19,8 +19,8 @@ from teleop_helpers import StartedServer
 from test_teleop import _recv
 
 import jaxmobman as jm
-from jaxmobman.teleop.origin import SECURITY_HEADERS, OriginPolicy, machine_addresses
-from jaxmobman.teleop.server import TeleopServer, urls
+from jaxmobman.apps.teleop.origin import SECURITY_HEADERS, OriginPolicy, machine_addresses
+from jaxmobman.apps.teleop.server import TeleopServer, urls
 
 TOKEN = "a-token-of-twenty-four-c"
 

@@ -9,8 +9,8 @@ import pytest
 from teleop_helpers import RunningServer
 
 import jaxmobman as jm
-from jaxmobman.teleop.origin import SECURITY_HEADERS, OriginPolicy, normalise_origin
-from jaxmobman.teleop.server import TeleopServer
+from jaxmobman.apps.teleop.origin import SECURITY_HEADERS, OriginPolicy, normalise_origin
+from jaxmobman.apps.teleop.server import TeleopServer
 
 
 @pytest.fixture(scope="module")

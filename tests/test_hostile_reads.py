@@ -15,8 +15,8 @@ import pytest
 from test_hostile_files import _refused, _valid, _write
 
 import jaxmobman as jm
-from jaxmobman.cli import main
-from jaxmobman.safe_files import FileError, read_bounded, read_json, read_npz
+from jaxmobman.apps.cli import main
+from jaxmobman.runtime.safe_files import FileError, read_bounded, read_json, read_npz
 
 
 def _with_member(tmp_path, name: str, header: bytes, data: bytes = b"\0" * 64):
@@ -173,9 +173,10 @@ def test_gains_files_that_overflow_repeat_or_hold_null_are_refused_by_name(tmp_p
 
 
 def test_a_header_beyond_the_longest_horizon_is_refused_before_its_rows_are_read(tmp_path, capsys):
-    from jaxmobman import cli, scenario
+    from jaxmobman.apps import argtypes
+    from jaxmobman.sim import scenario
 
-    assert cli.MAX_HORIZON == scenario.MAX_HORIZON
+    assert argtypes.MAX_HORIZON == scenario.MAX_HORIZON
     path = _with_member(tmp_path, "joystick", _npy_header(f"(4, {scenario.MAX_HORIZON + 1}, 2)"))
     _refused(
         tmp_path, capsys, ["sweep", "--n", "1", "--scenarios", str(path)], "a horizon of 1000001; expected at most"

@@ -9,8 +9,8 @@ from teleop_helpers import RunningServer
 from test_teleop import _recv
 
 import jaxmobman as jm
-from jaxmobman.scenario import load_scenarios
-from jaxmobman.teleop.server import TeleopServer
+from jaxmobman.apps.teleop.server import TeleopServer
+from jaxmobman.sim.scenario import load_scenarios
 
 
 @pytest.fixture(scope="module")

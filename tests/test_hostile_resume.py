@@ -9,10 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from jaxmobman import folder_lock
-from jaxmobman.cli import main
-from jaxmobman.safe_files import npz_bytes, read_npz
-from jaxmobman.sweep import LOCK_NAME, load_sweep
+from jaxmobman.apps.cli import main
+from jaxmobman.eval.sweep import LOCK_NAME, load_sweep
+from jaxmobman.runtime import folder_lock
+from jaxmobman.runtime.safe_files import npz_bytes, read_npz
 
 TINY = ["--n", "8", "--horizon", "60", "--chunk-size", "2", "--no-progress"]
 
@@ -32,7 +32,7 @@ def reference(tmp_path_factory):
 
 def _interrupted(tmp_path, monkeypatch):
     """A sweep stopped after its second chunk: its folder, holding two chunks."""
-    from jaxmobman import sweep
+    from jaxmobman.eval import sweep
 
     real, calls = sweep.write_chunk, {"n": 0}
 
@@ -146,7 +146,7 @@ def test_a_plain_rerun_keeps_the_chunks_of_an_interrupted_run_of_another_configu
 
 @pytest.mark.parametrize("name", ["metrics.npz", "summary.json"])
 def test_a_result_path_in_the_way_is_refused_before_the_work(tmp_path, capsys, monkeypatch, name):
-    from jaxmobman import sweep
+    from jaxmobman.eval import sweep
 
     out = tmp_path / "d"
     (out / name).mkdir(parents=True)
@@ -208,7 +208,7 @@ def test_the_root_folder_or_an_empty_name_as_out_is_refused(capsys, out):
 def test_a_chunk_spoilt_after_it_was_written_fails_the_sweep_instead_of_ending_it_silently(
     tmp_path, monkeypatch, capsys
 ):
-    from jaxmobman import sweep
+    from jaxmobman.eval import sweep
 
     real = sweep.write_chunk
 

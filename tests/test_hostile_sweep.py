@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from jaxmobman.cli import main
-from jaxmobman.sweep import LOCK_NAME, load_sweep
+from jaxmobman.apps.cli import main
+from jaxmobman.eval.sweep import LOCK_NAME, load_sweep
 
 TINY = ["--n", "4", "--horizon", "60", "--no-progress"]
 

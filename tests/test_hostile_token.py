@@ -8,9 +8,9 @@ import pytest
 from teleop_helpers import RunningServer
 
 import jaxmobman as jm
-from jaxmobman.cli import _teleop_token as teleop_token
-from jaxmobman.cli import build_parser
-from jaxmobman.teleop.server import TOKEN_COOKIE, TeleopServer
+from jaxmobman.apps.cli import build_parser
+from jaxmobman.apps.commands import teleop_token
+from jaxmobman.apps.teleop.server import TOKEN_COOKIE, TeleopServer
 
 TOKEN = "a-token-of-twenty-four-c"
 

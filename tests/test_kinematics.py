@@ -96,7 +96,7 @@ def test_manipulability_is_the_volume_of_jbar_and_the_arm_singularity_is_seen(x6
     """w = sqrt(det(J̄ J̄ᵀ)). With the arm stretched (qb2 = 0) the arm's own Jacobian loses rank
     (its two columns are parallel) while the platform keeps J̄ of full rank: w stays positive and
     the arm's manipulability |w_b| vanishes, which is why the indicator is min(w, |w_b|)."""
-    from jaxmobman.potentials import arm_manipulability
+    from jaxmobman.constraints.reference import arm_manipulability
 
     robot = jm.Robot()
     for qb2 in (-0.8, 0.0, np.pi):

@@ -69,6 +69,7 @@ def _one_step_each(ctrl):
     return model, data, dx
 
 
+@pytest.mark.mjx
 def test_one_mjx_step_equals_one_c_mujoco_step():
     _, data, dx = _one_step_each([0.03, -0.02, 4.0, 3.0])  # no actuator at its torque limit
     for field, atol in (("qpos", 1e-6), ("qvel", 1e-5), ("qacc_warmstart", 1e-2), ("actuator_force", 1e-5)):
@@ -76,12 +77,14 @@ def test_one_mjx_step_equals_one_c_mujoco_step():
     np.testing.assert_allclose(np.asarray(dx.site_xpos), data.site_xpos, atol=1e-6)
 
 
+@pytest.mark.mjx
 def test_one_mjx_step_equals_one_c_mujoco_step_in_float64(x64):
     _, data, dx = _one_step_each([0.03, -0.02, 4.0, 3.0])
     for field in ("qpos", "qvel", "actuator_force", "site_xpos"):
         np.testing.assert_allclose(np.asarray(getattr(dx, field)), getattr(data, field), atol=1e-12, err_msg=field)
 
 
+@pytest.mark.mjx
 def test_mjx_and_c_mujoco_part_when_a_servo_is_at_its_torque_limit(x64):
     # Measured behaviour, kept visible: with qb2's force clamped at its limit, C MuJoCo's implicitfast
     # drops the clamped actuator's damping from the implicit step and MJX keeps it, so one step

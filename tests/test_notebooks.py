@@ -1,5 +1,6 @@
 """Every notebook runs top to bottom at a small size (errors fatal, with a timeout)."""
 
+import json
 from pathlib import Path
 
 import nbformat
@@ -8,43 +9,8 @@ from nbclient import NotebookClient
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
 
-SMALL = {
-    "controller_comparison.ipynb": {
-        "JAXMOBMAN_NB_N": "16",
-        "JAXMOBMAN_NB_HORIZON": "100",
-        "JAXMOBMAN_NB_FACTORIAL_N": "8",
-        "JAXMOBMAN_NB_FILLS": "0.5,1.0",
-        "JAXMOBMAN_NB_AGGRESSIVENESS": "0.8",
-        "JAXMOBMAN_NB_HARD_N": "0",  # the hard fields: the same sweeps on other generators (compiles only)
-        "JAXMOBMAN_NB_MUJOCO_N": "4",
-        "JAXMOBMAN_NB_CONTROLLERS": "paper,qp",
-    },
-    "success_statistics.ipynb": {
-        "JAXMOBMAN_NB_N": "48",
-        "JAXMOBMAN_NB_FACTORIAL_N": "16",
-        "JAXMOBMAN_NB_HORIZON": "200",
-        "JAXMOBMAN_NB_ABLATION_N": "16",
-        "JAXMOBMAN_NB_ABLATION_VARIANTS": "2006 form,all fixes",
-    },
-    "dynamics_gap.ipynb": {
-        "JAXMOBMAN_NB_N": "8",
-        "JAXMOBMAN_NB_HORIZON": "100",
-    },
-    "gain_tuning.ipynb": {
-        "JAXMOBMAN_NB_ITERATIONS": "4",
-        "JAXMOBMAN_NB_BATCH": "4",
-        "JAXMOBMAN_NB_N_TRAIN": "8",
-        "JAXMOBMAN_NB_N_VAL": "8",
-        "JAXMOBMAN_NB_N_TEST": "16",
-        "JAXMOBMAN_NB_HORIZON": "100",
-        "JAXMOBMAN_NB_SEEDS": "0",
-        "JAXMOBMAN_NB_BUDGETS": "2",
-        "JAXMOBMAN_NB_CONTROLLERS": "paper,qp",
-        "JAXMOBMAN_NB_N_MUJOCO": "4",
-        "JAXMOBMAN_NB_MUJOCO_ITERATIONS": "1",
-        "JAXMOBMAN_NB_SPEED_WEIGHTS": "0.25,4",
-    },
-}
+#: The small sizes of each notebook, shared with the documentation build (docs/conf.py).
+SMALL = json.loads((NOTEBOOKS / "small_sizes.json").read_text())
 
 
 def test_every_notebook_is_listed_and_stored_without_outputs():
@@ -60,6 +26,7 @@ SLOW = {"gain_tuning.ipynb", "dynamics_gap.ipynb", "success_statistics.ipynb"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(SMALL)])
+@pytest.mark.notebook
 def test_notebook_runs_at_small_size(tmp_path, monkeypatch, name):
     for key, value in SMALL[name].items():
         monkeypatch.setenv(key, value)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import quadprog
 
-from jaxmobman import qp
+from jaxmobman.core import boxqp as qp
 
 
 def _problem(rng, n=4):

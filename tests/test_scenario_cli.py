@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman.cli import main
-from jaxmobman.metrics import Metrics
+from jaxmobman.apps.cli import main
+from jaxmobman.eval.metrics import Metrics
 
 
 def test_generators_deterministic_per_key_and_chunking():
@@ -180,7 +180,7 @@ def test_cli_reproduce_writes_figures_and_trajectory(tmp_path):
 
 
 def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatch):
-    from jaxmobman import sweep
+    from jaxmobman.eval import sweep
 
     cfg = sweep.SweepConfig(n=10, seed=4, chunk_size=4, generator=jm.GeneratorConfig(horizon=120))
     sweep.run_sweep(cfg, tmp_path / "full", progress=False)
@@ -227,7 +227,7 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path, monkeypatc
 
 
 def test_resume_refuses_a_different_configuration(tmp_path, monkeypatch):
-    from jaxmobman import sweep
+    from jaxmobman.eval import sweep
 
     cfg = sweep.SweepConfig(n=6, seed=1, chunk_size=3, generator=jm.GeneratorConfig(horizon=60))
     chunks = tmp_path / "chunks"

@@ -11,10 +11,10 @@ import pytest
 from teleop_helpers import RunningServer
 
 import jaxmobman as jm
-from jaxmobman.scenario import load_scenarios
-from jaxmobman.teleop import protocol
-from jaxmobman.teleop.server import TeleopServer
-from jaxmobman.teleop.session import LiveSession
+from jaxmobman.apps.teleop import protocol
+from jaxmobman.apps.teleop.server import TeleopServer
+from jaxmobman.apps.teleop.session import LiveSession
+from jaxmobman.sim.scenario import load_scenarios
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """End to end in headless Chromium: load the page, drag the joystick, see the robot move on the
 canvas, record, and replay the saved scenario file to the same path.
 
-Needs Debian's ``chromium`` (``make test`` installs it: ``make browser``) and Playwright (a dev
+Needs Debian's ``chromium`` (``make test-marked`` installs it: ``make browser``) and Playwright (a dev
 dependency), which drives that browser; nothing is downloaded. The screenshot is written to
 ``$JAXMOBMAN_ARTIFACTS`` (default ``runs/test-artifacts``) as ``teleop.png``.
 """
@@ -17,8 +17,10 @@ import pytest
 from teleop_helpers import RunningApp, RunningServer
 
 import jaxmobman as jm
-from jaxmobman.scenario import load_scenarios
-from jaxmobman.teleop.server import TeleopServer
+from jaxmobman.apps.teleop.server import TeleopServer
+from jaxmobman.sim.scenario import load_scenarios
+
+pytestmark = pytest.mark.browser  # Chromium: `make test-marked` (make browser installs it)
 
 CHROMIUM = os.environ.get("JAXMOBMAN_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = Path(os.environ.get("JAXMOBMAN_ARTIFACTS", Path(__file__).resolve().parent.parent / "runs/test-artifacts"))

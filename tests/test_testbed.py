@@ -10,8 +10,8 @@ import pytest
 from user import wall  # a user's constraint and controller, defined outside the package (tests/user/)
 
 import jaxmobman as jm
-from jaxmobman.cli import main
-from jaxmobman.metrics import LIMIT_SLACK, scenario_metrics
+from jaxmobman.apps.cli import main
+from jaxmobman.eval.metrics import LIMIT_SLACK, scenario_metrics
 
 QP_CONTROLLERS = ("qp", "paper-qp")
 
@@ -140,7 +140,7 @@ def test_every_plant_follows_the_protocol_and_models_the_robot_it_is_given():
 
 
 def test_the_comparison_table_has_a_cell_per_column_and_each_rate_with_its_interval():
-    from jaxmobman.compare import TABLE_RATES, comparison_table
+    from jaxmobman.studies.compare import TABLE_RATES, comparison_table
 
     def summary(k):
         s = {"speed_ratio_mean": 0.8, "tracking_rmse_mean": 1e-3 * k, "tracking_rmse_p95": 2e-3 * k}

@@ -1,4 +1,4 @@
-"""The vectorisable sines and cosines (jaxmobman.trig) against float64, and the sweep without libm calls."""
+"""The vectorisable sines and cosines (jaxmobman.core.trig) against float64, and the sweep without libm calls."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman import trig
+from jaxmobman.core import trig
 
 
 @pytest.mark.parametrize("limit", [1.0, 10.0, 1e4])
@@ -63,14 +63,14 @@ def test_sin_over_is_smooth_and_finite_at_zero(rng):
 
 def test_the_sweep_program_calls_no_sine_or_cosine():
     """XLA's CPU backend makes each sine or cosine a scalar libm call inside its kernel; the sweep
-    program of the default controller has none (jaxmobman.trig)."""
-    from jaxmobman.closed_loop import _batched
-    from jaxmobman.sweep import sweep_function
+    program of the default controller has none (jaxmobman.core.trig)."""
+    from jaxmobman.eval.sweep import sweep_function
+    from jaxmobman.sim.batching import vmap_chunk
 
     robot, config = jm.Robot(), jm.GeneratorConfig(horizon=20)
     scenarios = jm.random_scenarios(jax.random.key(0), 2, config, robot)
     for controller in (jm.PaperController(), jm.PaperController.original()):
-        fn = _batched(sweep_function(jm.KinematicPlant(), controller, config.dt), 2)
+        fn = vmap_chunk(sweep_function(jm.KinematicPlant(), controller, config.dt), 2)
         text = fn.lower(scenarios, robot, jm.Gains()).as_text()
         assert "stablehlo.sine" not in text and "stablehlo.cosine" not in text
         assert "stablehlo.multiply" in text  # the program is there

@@ -10,14 +10,18 @@ import pytest
 from jax.test_util import check_grads
 
 import jaxmobman as jm
-from jaxmobman import tuning as tu
-from jaxmobman import tuning_checkpoint
-from jaxmobman.cli import main
-from jaxmobman.plots import tuning_curves_figure
-from jaxmobman.safe_files import npz_bytes, read_npz
-from jaxmobman.scenario import GeneratorConfig, Scenario
+from jaxmobman.apps.cli import main
+from jaxmobman.runtime.safe_files import npz_bytes, read_npz
+from jaxmobman.sim.scenario import GeneratorConfig, Scenario
+from jaxmobman.tune import checkpoint as tuning_checkpoint
+from jaxmobman.tune import loss as tune_loss
+from jaxmobman.tune import methods as tune_methods
+from jaxmobman.tune import params as tune_params
+from jaxmobman.tune import problem as tune_problem
+from jaxmobman.tune import runner as tune_runner
+from jaxmobman.viz.plots import tuning_curves_figure
 
-EXACT = tu.Problem()  # exact arbitration derivative (the default)
+EXACT = tune_problem.Problem()  # exact arbitration derivative (the default)
 
 
 def _batch(key, n, horizon, **kw):
@@ -28,9 +32,13 @@ def _batch(key, n, horizon, **kw):
 def test_check_grads_of_the_loss_on_short_rollouts(x64, key):
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 3, 40)
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS + tu.OPTIONAL_PARAMETERS)
+    theta = tune_params.gains_to_theta(base, tune_params.DEFAULT_PARAMETERS + tune_params.OPTIONAL_PARAMETERS)
     check_grads(
-        jax.jit(lambda th: tu.batch_loss(EXACT, robot, base, th, batch)), (theta,), order=1, modes=("rev",), eps=1e-6
+        jax.jit(lambda th: tune_problem.batch_loss(EXACT, robot, base, th, batch)),
+        (theta,),
+        order=1,
+        modes=("rev",),
+        eps=1e-6,
     )
 
 
@@ -47,18 +55,18 @@ def test_autodiff_matches_finite_differences_over_a_full_length_rollout(x64):
         obstacle_mask=jnp.ones((1, 1), bool),
         q0=jnp.asarray([[0.4, 1.2, 0.0, 0.0, 0.3, 0.0, 0.0]]),
     )
-    params = tu.DEFAULT_PARAMETERS + tu.OPTIONAL_PARAMETERS
-    theta = tu.gains_to_theta(base, params)
-    loss, grad = tu.loss_and_grad(EXACT, robot, base, theta, sc)
-    flat = tu.flatten_theta(theta, params)
-    g = tu.flatten_theta(grad, params)
-    f = jax.jit(lambda th: tu.batch_loss(EXACT, robot, base, th, sc))
+    params = tune_params.DEFAULT_PARAMETERS + tune_params.OPTIONAL_PARAMETERS
+    theta = tune_params.gains_to_theta(base, params)
+    loss, grad = tune_problem.loss_and_grad(EXACT, robot, base, theta, sc)
+    flat = tune_params.flatten_theta(theta, params)
+    g = tune_params.flatten_theta(grad, params)
+    f = jax.jit(lambda th: tune_problem.batch_loss(EXACT, robot, base, th, sc))
     eps = 1e-6
     for i in range(flat.size):
         e = np.zeros_like(flat)
         e[i] = eps
-        up = float(f(tu.unflatten_theta(flat + e, theta, params)))
-        down = float(f(tu.unflatten_theta(flat - e, theta, params)))
+        up = float(f(tune_params.unflatten_theta(flat + e, theta, params)))
+        down = float(f(tune_params.unflatten_theta(flat - e, theta, params)))
         fd = (up - down) / (2 * eps)
         assert abs(fd - g[i]) <= 1e-3 * max(abs(fd), 1e-3 * abs(float(loss))), (i, fd, g[i])
 
@@ -87,7 +95,7 @@ def test_no_nan_gradient_at_singular_or_touching_states():
     )
     # One obstacle in each field's first slot, the other 11 masked: the shapes of the CLI test's
     # minibatch halves (2 scenarios x 100 steps x 12 slots), computed as the CLI computes them (the
-    # halves' gradient program, tu._on_devices), so both compile one program.
+    # halves' gradient program, tune_problem.on_devices), so both compile one program.
     first = jnp.asarray([[3.0, 3.0], [3.0, 3.0], [3.0, 3.0], [0.35, 0.0]])[:, None, :]
     obstacles = jnp.concatenate([first, jnp.full((4, 11, 2), 30.0)], axis=1)
     sc = Scenario(
@@ -96,17 +104,17 @@ def test_no_nan_gradient_at_singular_or_touching_states():
         obstacle_mask=jnp.arange(12)[None, :].repeat(4, 0) == 0,
         q0=q0,
     )
-    names = tu.all_parameters()  # every gain the paper's controller reads
-    theta = tu.gains_to_theta(base, names)
-    for loss, grad in tu._on_devices(tu.Problem(), robot, base, theta, sc, 2, per_scenario=False):
+    names = tune_problem.all_parameters()  # every gain the paper's controller reads
+    theta = tune_params.gains_to_theta(base, names)
+    for loss, grad in tune_problem.on_devices(tune_problem.Problem(), robot, base, theta, sc, 2, per_scenario=False):
         assert np.isfinite(float(loss))
-        flat = tu.flatten_theta(grad, names)
+        flat = tune_params.flatten_theta(grad, names)
         assert np.all(np.isfinite(flat))
         assert np.count_nonzero(flat) > 10  # the gains reach the loss
 
 
 def test_cotangent_fences_change_no_value_and_show_only_under_differentiation():
-    from jaxmobman._util import cotangent_fence, cotangent_fences
+    from jaxmobman.core.fences import cotangent_fence, cotangent_fences
 
     def f(x, gate=None):
         def inner(x):
@@ -138,28 +146,28 @@ def test_cotangent_fences_change_no_value_and_show_only_under_differentiation():
 def test_the_tuning_gradient_fences_the_values_many_kernels_read(key):
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 2, 3)
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    theta = tune_params.gains_to_theta(base, tune_params.DEFAULT_PARAMETERS)
 
     def conds(problem):
-        return str(jax.make_jaxpr(jax.grad(lambda th: tu.batch_loss(problem, robot, base, th, batch)))(theta)).count(
-            "cond["
-        )
+        return str(
+            jax.make_jaxpr(jax.grad(lambda th: tune_problem.batch_loss(problem, robot, base, th, batch)))(theta)
+        ).count("cond[")
 
     # Five fences a step, a cond each in the plain scan's gradient: the pseudo-inverse, the
     # constraints' context, the tangential command's inputs and its result, and the two terms the
     # alpha scaling reads (under the checkpoint each shows twice: linearised and recomputed).
-    assert conds(tu.Problem(fence_cotangents=False)) == 0
-    assert conds(tu.Problem(checkpoint=False)) == 5
-    assert conds(tu.Problem()) == 10
+    assert conds(tune_problem.Problem(fence_cotangents=False)) == 0
+    assert conds(tune_problem.Problem(checkpoint=False)) == 5
+    assert conds(tune_problem.Problem()) == 10
 
 
 @pytest.mark.slow
 def test_the_fenced_gradient_is_the_unfenced_one(x64, key):
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 3, 40)
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
-    fenced = tu.loss_and_grad(tu.Problem(), robot, base, theta, batch)
-    unfenced = tu.loss_and_grad(tu.Problem(fence_cotangents=False), robot, base, theta, batch)
+    theta = tune_params.gains_to_theta(base, tune_params.DEFAULT_PARAMETERS)
+    fenced = tune_problem.loss_and_grad(tune_problem.Problem(), robot, base, theta, batch)
+    unfenced = tune_problem.loss_and_grad(tune_problem.Problem(fence_cotangents=False), robot, base, theta, batch)
     np.testing.assert_allclose(fenced[0], unfenced[0], rtol=1e-12)
     for name in theta:
         np.testing.assert_allclose(fenced[1][name], unfenced[1][name], rtol=1e-9, atol=1e-12, err_msg=name)
@@ -168,14 +176,14 @@ def test_the_fenced_gradient_is_the_unfenced_one(x64, key):
 @pytest.mark.slow
 def test_train_step_compiles_once(key):
     robot, base = jm.Robot(), jm.Gains()
-    problem = tu.Problem(loss=tu.LossConfig(w_speed=0.5))  # a problem no other test compiles
-    theta = tu.gains_to_theta(base, tu.DEFAULT_PARAMETERS)
+    problem = tune_problem.Problem(loss=tune_loss.LossConfig(w_speed=0.5))  # a problem no other test compiles
+    theta = tune_params.gains_to_theta(base, tune_params.DEFAULT_PARAMETERS)
     a, b = _batch(key, 4, 50), _batch(jax.random.key(7), 4, 50)
-    tu.loss_and_grad(problem, robot, base, theta, a)
-    size = tu.loss_and_grad._cache_size()
+    tune_problem.loss_and_grad(problem, robot, base, theta, a)
+    size = tune_problem.loss_and_grad._cache_size()
     moved = jax.tree.map(lambda x: x + 0.1, theta)
-    tu.loss_and_grad(problem, robot, base, moved, b)
-    assert tu.loss_and_grad._cache_size() == size
+    tune_problem.loss_and_grad(problem, robot, base, moved, b)
+    assert tune_problem.loss_and_grad._cache_size() == size
 
 
 # Tuning end to end (files, resume, held-out) runs in the default suite through
@@ -184,14 +192,14 @@ def test_train_step_compiles_once(key):
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["grad", "smoothed", "cmaes", "random"])
 def test_tuning_lowers_the_held_out_loss(tmp_path, method):
-    config = tu.TuneConfig(
+    config = tune_runner.TuneConfig(
         method=method, iterations=12, batch_size=16, n_train=32, n_val=32, horizon=300, validate_every=4, popsize=4
     )
-    history = tu.tune(config, tmp_path, progress=False)
+    history = tune_runner.tune(config, tmp_path, progress=False)
     records = history["records"]
     assert [r["iteration"] for r in records] == [0, 4, 8, 12]
     assert records[-1]["rollouts"] == (12 * 16 if method == "grad" else 12 * 16 * 4)
-    results = tu.held_out(config, tmp_path, n_test=64)
+    results = tune_runner.held_out(config, tmp_path, n_test=64)
     assert results["tuned"]["loss"] < results["defaults"]["loss"]
     saved = jm.Gains.load(tmp_path / "gains.json")  # loadable by `jaxmobman sweep --gains`
     assert np.all(np.isfinite(np.asarray(saved.W)))
@@ -206,7 +214,9 @@ def test_cli_tune_writes_gains_history_and_held_out_summaries(tmp_path, capsys):
     assert main(args) == 0
     assert "held-out success rate" in capsys.readouterr().out
     history = json.loads((tmp_path / "history.json").read_text())
-    assert tuple(history["config"]["parameters"]) == tu.all_parameters(tu.Problem())  # every gain the law reads
+    assert tuple(history["config"]["parameters"]) == tune_problem.all_parameters(
+        tune_problem.Problem()
+    )  # every gain the law reads
     for name in ("gains.json", "history.json", "summary.json", "summary_defaults.json"):
         assert (tmp_path / name).exists(), name
     summary = json.loads((tmp_path / "summary_defaults.json").read_text())
@@ -214,7 +224,7 @@ def test_cli_tune_writes_gains_history_and_held_out_summaries(tmp_path, capsys):
     # defaults there again gives the file's figures.
     robot = jm.Robot()
     test = jm.random_scenarios(jax.random.key(0), 8, jm.GeneratorConfig(horizon=100), robot, start=16)
-    again = tu.evaluate(tu.Problem(exact=jm.PaperController()), robot, jm.Gains(), test)
+    again = tune_problem.evaluate(tune_problem.Problem(exact=jm.PaperController()), robot, jm.Gains(), test)
     assert summary["n"] == 8 and summary["success_rate"] == again["success_rate"]
     assert summary["tracking_rmse_mean"] == pytest.approx(again["tracking_rmse_mean"], rel=1e-6)
     with pytest.raises(SystemExit):
@@ -232,11 +242,11 @@ def test_non_finite_gradient_skips_the_step_and_never_writes_nan(tmp_path, monke
     def bad(problem, robot, base, theta, batch):
         return jnp.asarray(jnp.nan), jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), theta)
 
-    monkeypatch.setattr(tu, "loss_and_grad", bad)
+    monkeypatch.setattr(tune_problem, "loss_and_grad", bad)
     # The sizes of the CLI test below, so the validation program is compiled once for both.
-    config = tu.TuneConfig(iterations=3, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=1)
+    config = tune_runner.TuneConfig(iterations=3, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=1)
     with pytest.warns(RuntimeWarning, match="step skipped"):
-        history = tu.tune(config, tmp_path, progress=False)
+        history = tune_runner.tune(config, tmp_path, progress=False)
     assert history["skipped_steps"] == 3
     assert jm.Gains.load(tmp_path / "gains.json").to_dict() == jm.Gains().to_dict()
 
@@ -261,22 +271,22 @@ def test_tune_rejects_bad_gains_files(tmp_path, capsys, change, match):
 
 def test_tune_config_errors_name_the_field():
     with pytest.raises(ValueError, match="method"):
-        tu.TuneConfig(method="adam")
+        tune_runner.TuneConfig(method="adam")
     with pytest.raises(ValueError, match="parameters"):
-        tu.TuneConfig(parameters=("W", "M_x"))
+        tune_runner.TuneConfig(parameters=("W", "M_x"))
     with pytest.raises(ValueError, match="batch_size"):
-        tu.TuneConfig(batch_size=64, n_train=32)
-    assert dataclasses.replace(tu.TuneConfig(), parameters=("W",)).parameters == ("W",)
+        tune_runner.TuneConfig(batch_size=64, n_train=32)
+    assert dataclasses.replace(tune_runner.TuneConfig(), parameters=("W",)).parameters == ("W",)
     for bad in (-0.1, 1.5, float("nan"), True):
         with pytest.raises(ValueError, match="clip_scenarios"):
-            tu.TuneConfig(clip_scenarios=bad)
+            tune_runner.TuneConfig(clip_scenarios=bad)
     with pytest.raises(ValueError, match=r"clip_scenarios.*cmaes"):
-        tu.TuneConfig(method="cmaes", clip_scenarios=0.5)
+        tune_runner.TuneConfig(method="cmaes", clip_scenarios=0.5)
     for bad in (-0.1, 1.5, float("nan"), True):
         with pytest.raises(ValueError, match="switch_correction"):
-            tu.TuneConfig(switch_correction=bad)
+            tune_runner.TuneConfig(switch_correction=bad)
     with pytest.raises(ValueError, match=r"switch_correction.*smoothed"):
-        tu.TuneConfig(method="smoothed", switch_correction=0.9)
+        tune_runner.TuneConfig(method="smoothed", switch_correction=0.9)
 
 
 def test_smoothed_gradient_estimates_the_gradient():
@@ -287,10 +297,10 @@ def test_smoothed_gradient_estimates_the_gradient():
         return np.sum(a * y**2, axis=-1)
 
     eps = rng.normal(size=(20000, 3))
-    g = tu.smoothed_gradient(loss(x + 0.1 * eps), loss(x - 0.1 * eps), eps, 0.1)
+    g = tune_methods.smoothed_gradient(loss(x + 0.1 * eps), loss(x - 0.1 * eps), eps, 0.1)
     np.testing.assert_allclose(g, 2 * a * x, atol=0.03)
     # Across a step of the loss (a switch) it sees the jump, where a derivative sees nothing.
-    g = tu.smoothed_gradient(np.heaviside(0.1 * eps[:, 0], 0), np.heaviside(-0.1 * eps[:, 0], 0), eps, 0.1)
+    g = tune_methods.smoothed_gradient(np.heaviside(0.1 * eps[:, 0], 0), np.heaviside(-0.1 * eps[:, 0], 0), eps, 0.1)
     assert g[0] == pytest.approx(1 / (0.1 * np.sqrt(2 * np.pi)), rel=0.05)  # the step's smoothed slope
 
 
@@ -305,7 +315,7 @@ def test_switch_correction_adds_only_what_the_gradient_misses():
 
     # A smooth loss: the central difference is the gradient's slope exactly, so nothing is missed.
     slopes = np.broadcast_to(2 * a * x, (n, 3))
-    c = tu.switch_correction(quadratic(x + sigma * eps), quadratic(x - sigma * eps), eps, slopes, sigma)
+    c = tune_problem.switch_correction(quadratic(x + sigma * eps), quadratic(x - sigma * eps), eps, slopes, sigma)
     np.testing.assert_allclose(c, 0.0, atol=1e-12)
     # A step (a switch) half a smoothing radius away, on top of it, of a height of each
     # scenario's own (uniform in [0, 1]): the gradient sees only the quadratic, the correction
@@ -319,13 +329,13 @@ def test_switch_correction_adds_only_what_the_gradient_misses():
 
     plus = quadratic(x + sigma * eps) + step(x + sigma * eps)
     minus = quadratic(x - sigma * eps) + step(x - sigma * eps)
-    c = tu.switch_correction(plus, minus, eps, slopes, sigma)
+    c = tune_problem.switch_correction(plus, minus, eps, slopes, sigma)
     per = (plus - minus) / (2 * sigma) - np.sum(eps * slopes, axis=1)
     se = np.std(per[:, None] * eps, axis=0) / np.sqrt(n)
     expected = np.array([0.5 * np.exp(-0.125) / np.sqrt(2 * np.pi) / sigma, 0.0, 0.0])
     assert np.all(np.abs(c - expected) < 4 * se), (c, expected, se)
     # Clipped at a quantile, no scenario's missed slope counts for more than that quantile's.
-    clipped = tu.switch_correction(plus, minus, eps, slopes, sigma, quantile=0.9)
+    clipped = tune_problem.switch_correction(plus, minus, eps, slopes, sigma, quantile=0.9)
     limit = np.quantile(np.abs(per), 0.9)
     assert 0 < limit < np.max(np.abs(per))
     np.testing.assert_allclose(clipped, np.mean(np.clip(per, -limit, limit)[:, None] * eps, axis=0), rtol=1e-12)
@@ -336,9 +346,11 @@ def test_switch_correction_adds_only_what_the_gradient_misses():
 def test_scenario_gradients_in_forward_mode_are_those_of_reverse_mode(key):
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 2, 100)
-    theta = tu.gains_to_theta(base, tu.all_parameters())
-    losses, grads = tu.loss_and_scenario_grads(EXACT, robot, base, theta, batch)
-    f_losses, f_grads = tu.forward_value_and_grad(lambda th: tu.scenario_losses(EXACT, robot, base, th, batch), theta)
+    theta = tune_params.gains_to_theta(base, tune_problem.all_parameters())
+    losses, grads = tune_problem.loss_and_scenario_grads(EXACT, robot, base, theta, batch)
+    f_losses, f_grads = tune_problem.forward_value_and_grad(
+        lambda th: tune_problem.scenario_losses(EXACT, robot, base, th, batch), theta
+    )
     np.testing.assert_allclose(f_losses, losses, rtol=1e-5, atol=1e-6)
     for name in theta:
         np.testing.assert_allclose(f_grads[name], grads[name], rtol=1e-3, atol=1e-6)
@@ -348,7 +360,7 @@ def test_clipped_mean_bounds_every_scenario_against_the_raw_gradients():
     rng = np.random.default_rng(0)
     grads = {"a": rng.normal(size=(9, 2)) * np.arange(1, 10)[:, None] ** 2, "b": rng.normal(size=(9,))}
     norms = np.sqrt(np.sum(grads["a"] ** 2, axis=1) + grads["b"] ** 2)
-    mean, clip = tu.clipped_mean(grads, 0.5)
+    mean, clip = tune_problem.clipped_mean(grads, 0.5)
     assert clip == pytest.approx(np.median(norms))
     # Scenario by scenario: below the clip unchanged, above it scaled to the clip, same direction.
     scaled = {k: [] for k in grads}
@@ -360,12 +372,12 @@ def test_clipped_mean_bounds_every_scenario_against_the_raw_gradients():
     for k in grads:
         np.testing.assert_allclose(mean[k], np.mean(scaled[k], axis=0), rtol=1e-12)
     # The top quantile clips nothing: the plain mean.
-    plain, _ = tu.clipped_mean(grads, 1.0)
+    plain, _ = tune_problem.clipped_mean(grads, 1.0)
     for k in grads:
         np.testing.assert_allclose(plain[k], grads[k].mean(0), rtol=1e-12)
     # A zero gradient stays zero (no division by its norm).
     zero = {"a": np.zeros((3, 2)), "b": np.zeros(3)}
-    assert all(np.all(v == 0) for v in tu.clipped_mean(zero, 0.5)[0].values())
+    assert all(np.all(v == 0) for v in tune_problem.clipped_mean(zero, 0.5)[0].values())
 
 
 def edit_checkpoint(path, edit) -> None:
@@ -377,25 +389,25 @@ def edit_checkpoint(path, edit) -> None:
     path.write_bytes(npz_bytes(arrays))
 
 
-def _small_config(**changes) -> tu.TuneConfig:
+def _small_config(**changes) -> tune_runner.TuneConfig:
     """The tuning tests' sizes (those of the CLI test above, so programs are compiled once)."""
     sizes = dict(iterations=6, batch_size=4, n_train=8, n_val=8, horizon=100, validate_every=2, popsize=4)
-    return tu.TuneConfig(**sizes, parameters=tu.all_parameters(), **changes)
+    return tune_runner.TuneConfig(**sizes, parameters=tune_problem.all_parameters(), **changes)
 
 
 def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
     # A step far too long makes validations worse; each worse one sends the run back to the best
     # gains so far and halves the step. Sizes of the tests around, so programs are shared.
     config = _small_config(method="grad", learning_rate=3.0, backtrack=True)
-    history = tu.tune(config, tmp_path, progress=False)
+    history = tune_runner.tune(config, tmp_path, progress=False)
     losses = [r["val_loss"] for r in history["records"]]
     worse = sum(loss >= min(losses[:i]) for i, loss in enumerate(losses) if i > 0)
     assert worse >= 1, losses
     _, loop = tuning_checkpoint.load(tmp_path / "checkpoint.npz")
-    theta = tu.gains_to_theta(jm.Gains(), config.parameters)
+    theta = tune_params.gains_to_theta(jm.Gains(), config.parameters)
     tuning_checkpoint.restore(loop, {"theta": theta})
     assert loop["step_scale"] == 0.5**worse
-    best = tu.gains_to_theta(tu.Gains.load(tmp_path / "gains.json"), config.parameters)
+    best = tune_params.gains_to_theta(jm.Gains.load(tmp_path / "gains.json"), config.parameters)
     if losses[-1] >= min(losses[:-1]):  # the run ended on a worse validation: it is back at the best
         for name in config.parameters:
             np.testing.assert_allclose(np.asarray(loop["theta"][name]), np.asarray(best[name]), rtol=1e-5, atol=1e-5)
@@ -422,13 +434,13 @@ def test_interrupted_tuning_resumes_to_the_uninterrupted_result(
     config = _small_config(
         method=method, backtrack=backtrack, learning_rate=lr, clip_scenarios=clip, switch_correction=correction
     )
-    whole = tu.tune(config, tmp_path / "whole", progress=False)
+    whole = tune_runner.tune(config, tmp_path / "whole", progress=False)
     if method == "grad":  # the corrected gradient's two extra forward rollouts of each scenario are counted
         assert whole["rollouts"] == config.iterations * config.batch_size * (3 if correction else 1)
     calls = {"n": 0}
     name = "split_loss_and_grad" if method == "grad" else "split_population_loss"
     name = "corrected_loss_and_grad" if correction else name
-    real = getattr(tu, name)
+    real = getattr(tune_methods, name)
 
     def interrupted(*args):
         calls["n"] += 1
@@ -436,38 +448,38 @@ def test_interrupted_tuning_resumes_to_the_uninterrupted_result(
             raise KeyboardInterrupt
         return real(*args)
 
-    monkeypatch.setattr(tu, name, interrupted)
+    monkeypatch.setattr(tune_methods, name, interrupted)
     with pytest.raises(KeyboardInterrupt):
-        tu.tune(config, tmp_path / "parts", progress=False)
-    monkeypatch.setattr(tu, name, real)
+        tune_runner.tune(config, tmp_path / "parts", progress=False)
+    monkeypatch.setattr(tune_methods, name, real)
     assert json.loads((tmp_path / "parts" / "history.json").read_text())["status"] == "running"
-    resumed = tu.tune(config, tmp_path / "parts", progress=False, resume=True)
+    resumed = tune_runner.tune(config, tmp_path / "parts", progress=False, resume=True)
     keys = ("iteration", "rollouts", "val_loss", "train_loss", "gains")
     assert [[r[k] for k in keys] for r in resumed["records"]] == [[r[k] for k in keys] for r in whole["records"]]
     assert (tmp_path / "parts" / "gains.json").read_text() == (tmp_path / "whole" / "gains.json").read_text()
     with pytest.raises(ValueError, match="another configuration"):
-        tu.tune(dataclasses.replace(config, seed=1), tmp_path / "parts", progress=False, resume=True)
+        tune_runner.tune(dataclasses.replace(config, seed=1), tmp_path / "parts", progress=False, resume=True)
     # A checkpoint written before a setting existed resumes, the setting taking its default.
     edit_checkpoint(tmp_path / "parts" / "checkpoint.npz", lambda doc: doc["loss_config"].pop("w_tolerance"))
-    again = tu.tune(config, tmp_path / "parts", progress=False, resume=True)
+    again = tune_runner.tune(config, tmp_path / "parts", progress=False, resume=True)
     assert again["records"] == resumed["records"]
 
 
 def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_the_whole_minibatch(key):
     # After the resume tests, whose clipped run compiled the programs this one calls (the same
-    # shapes), and the NaN test, which compiled the gradient of a minibatch half (tu._on_devices).
+    # shapes), and the NaN test, which compiled the gradient of a minibatch half (tune_problem.on_devices).
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 4, 100)
-    theta = tu.gains_to_theta(base, tu.all_parameters())
-    losses, grads = tu.split_scenario_grads(EXACT, robot, base, theta, batch, 2)
-    loss, grad = tu._on_devices(EXACT, robot, base, theta, batch, 2, per_scenario=False)[0]  # of batch[:2]
+    theta = tune_params.gains_to_theta(base, tune_problem.all_parameters())
+    losses, grads = tune_problem.split_scenario_grads(EXACT, robot, base, theta, batch, 2)
+    loss, grad = tune_problem.on_devices(EXACT, robot, base, theta, batch, 2, per_scenario=False)[0]  # of batch[:2]
     np.testing.assert_allclose(float(np.mean(losses[:2])), float(loss), rtol=1e-6)
     for name in theta:
         assert grads[name].shape == (4, *jnp.shape(theta[name]))
         np.testing.assert_allclose(grads[name][:2].mean(0), grad[name], rtol=1e-4, atol=1e-7)
 
-    loss, grad = tu.split_loss_and_grad(EXACT, robot, base, theta, batch, 2, clip=0.5)
-    expected, _ = tu.clipped_mean(grads, 0.5)
+    loss, grad = tune_problem.split_loss_and_grad(EXACT, robot, base, theta, batch, 2, clip=0.5)
+    expected, _ = tune_problem.clipped_mean(grads, 0.5)
     assert float(loss) == pytest.approx(np.mean(losses), rel=1e-6)
     for name in theta:
         np.testing.assert_allclose(grad[name], expected[name], rtol=1e-6, atol=1e-9)
@@ -477,7 +489,7 @@ def test_scenario_gradients_average_to_the_batch_gradient_and_are_clipped_over_t
 
     # Clipping happened, and over the four scenarios: not the plain mean, not the slices' clips.
     plain = {k: v.mean(0) for k, v in grads.items()}
-    per_slice = [tu.clipped_mean({k: v[i : i + 2] for k, v in grads.items()}, 0.5)[0] for i in (0, 2)]
+    per_slice = [tune_problem.clipped_mean({k: v[i : i + 2] for k, v in grads.items()}, 0.5)[0] for i in (0, 2)]
     sliced = {k: (per_slice[0][k] + per_slice[1][k]) / 2 for k in theta}
     for other in (plain, sliced):
         assert np.linalg.norm(flat(grad) - flat(other)) > 1e-3 * np.linalg.norm(flat(other))
@@ -488,22 +500,22 @@ def test_paired_losses_are_each_scenarios_loss_under_its_own_gains(key):
     # whatever the slices (sizes of the tests above, so the programs are shared).
     robot, base = jm.Robot(), jm.Gains()
     batch = _batch(key, 4, 100)
-    theta = tu.gains_to_theta(base, tu.all_parameters())
+    theta = tune_params.gains_to_theta(base, tune_problem.all_parameters())
     names = tuple(theta)
-    x = tu.flatten_theta(theta, names)
+    x = tune_params.flatten_theta(theta, names)
     steps = np.random.default_rng(0).normal(size=(8, x.size)) * 0.1
-    points = [tu.unflatten_theta(x + d, theta, names) for d in steps]
+    points = [tune_params.unflatten_theta(x + d, theta, names) for d in steps]
 
     def stacked(some):
         return jax.tree.map(lambda *a: jnp.stack(a), *some)
 
     paired = np.concatenate(
-        tu.split_paired_losses(EXACT, robot, base, stacked(points[:4]), stacked(points[4:]), batch, 2)
+        tune_problem.split_paired_losses(EXACT, robot, base, stacked(points[:4]), stacked(points[4:]), batch, 2)
     )
     assert paired.shape == (8,)
     for j, th in enumerate(points):
         # Every scenario's loss under gains th, by the gradient program the tests above compiled.
-        losses, _ = tu.split_scenario_grads(EXACT, robot, base, th, batch, 2)
+        losses, _ = tune_problem.split_scenario_grads(EXACT, robot, base, th, batch, 2)
         # To rounding: another program's kernels (6e-6 relative seen here).
         assert float(paired[j]) == pytest.approx(float(losses[j % 4]), rel=1e-4, abs=1e-8), j
     assert not np.allclose(paired[:4], paired[4:])  # the two sets of gains differ

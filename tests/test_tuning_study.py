@@ -12,23 +12,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jaxmobman.metrics import wilson_interval
-from jaxmobman.tuning_study import (
-    _paired,
-    _reached,
-    check_study,
-    format_controllers,
-    format_controllers_seeds,
-    format_pareto,
-    format_spread,
-    format_study,
-    gradient_spread,
-    pool_controllers,
-    precision_gap,
-    run_study,
-    summarize_study,
-    t_interval,
-)
+from jaxmobman.eval.metrics import wilson_interval
+from jaxmobman.studies.common import first_reached, paired_difference, t_interval
+from jaxmobman.studies.gradient_spread import format_spread, gradient_spread, precision_gap
+from jaxmobman.studies.pareto import format_pareto
+from jaxmobman.studies.transfer import format_controllers, format_controllers_seeds, pool_controllers
+from jaxmobman.studies.tuning_seeds import check_study, format_study, run_study, summarize_study
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -52,7 +41,7 @@ def test_t_interval_is_students():
 
 def test_reached_is_the_first_point_at_or_below_the_target():
     curve = [{"rollouts": 0, "test_loss": 3.0}, {"rollouts": 64, "test_loss": 2.0}, {"rollouts": 128, "test_loss": 1.0}]
-    assert _reached(curve, 2.0) == 64 and _reached(curve, 0.5) is None
+    assert first_reached(curve, 2.0) == 64 and first_reached(curve, 0.5) is None
 
 
 def test_summary_pools_success_and_pairs_the_loss_difference_by_seed():
@@ -91,7 +80,7 @@ def test_summary_pools_success_and_pairs_the_loss_difference_by_seed():
 
 
 def test_study_curves_draw_each_methods_mean_over_seeds_where_their_validations_align():
-    from jaxmobman.plots import study_curves_figure
+    from jaxmobman.viz.plots import study_curves_figure
 
     table = [(1.0, 1.0, 320), (1.5, 1.0, 1600), (1.8, 1.0, 1600)]  # grad, CMA-ES, random
     runs = [
@@ -262,7 +251,7 @@ def test_scenario_gradients_experiment_runs(tmp_path):
 
 
 def test_paired_counts_and_the_controllers_table():
-    paired = _paired(np.array([1, 1, 0, 0, 1]), np.array([1, 0, 1, 1, 1]))
+    paired = paired_difference(np.array([1, 1, 0, 0, 1]), np.array([1, 0, 1, 1, 1]))
     assert paired == {"only_defaults": 1, "only_tuned": 2, "both": 2}
     cell = {"n": 5, "success_rate": 0.6, "success_ci95": list(wilson_interval(3, 5))}
     entry = {
@@ -300,11 +289,11 @@ def _controllers_result(seed, n, successes, losses, fine=False):
             "collision_rate": float((~ok).mean()),
             "loss": losses[cell],
         }
-    entry["kinematic_paired"] = _paired(successes["kinematic_defaults"], successes["kinematic_tuned"])
-    entry["mujoco_paired"] = _paired(successes["mujoco_defaults"], successes["mujoco_tuned"])
+    entry["kinematic_paired"] = paired_difference(successes["kinematic_defaults"], successes["kinematic_tuned"])
+    entry["mujoco_paired"] = paired_difference(successes["mujoco_defaults"], successes["mujoco_tuned"])
     if fine:
-        entry["mujoco_fine_paired"] = _paired(successes["mujoco_defaults"], successes["mujoco_fine_tuned"])
-        entry["mujoco_fine_vs_tuned"] = _paired(successes["mujoco_tuned"], successes["mujoco_fine_tuned"])
+        entry["mujoco_fine_paired"] = paired_difference(successes["mujoco_defaults"], successes["mujoco_fine_tuned"])
+        entry["mujoco_fine_vs_tuned"] = paired_difference(successes["mujoco_tuned"], successes["mujoco_fine_tuned"])
     generator = {"horizon": 60, "layout": "corridor", "aggressiveness": 1.0, "n_obstacles": 8}
     return {"seed": seed, "n_test": n, "n_mujoco": len(successes["mujoco_defaults"]), "generator": generator,
             "iterations": 2, "mujoco_iterations": int(fine), "controllers": {"qp": entry}}  # fmt: skip
@@ -333,7 +322,7 @@ def test_pooling_controllers_over_seeds_matches_the_raw_scenarios():
     for tier in ("kinematic", "mujoco"):
         a = np.concatenate([r[f"{tier}_defaults"] for r in raw])
         b = np.concatenate([r[f"{tier}_tuned"] for r in raw])
-        assert entry[f"{tier}_paired"] == _paired(a, b)
+        assert entry[f"{tier}_paired"] == paired_difference(a, b)
         change = [x[f"{tier}_tuned"] - x[f"{tier}_defaults"] for x in losses]
         half = stats.t.ppf(0.975, 1) * np.std(change, ddof=1) / math.sqrt(2)
         assert entry[f"{tier}_loss_change"]["per_seed"] == change
@@ -346,7 +335,7 @@ def test_pooling_controllers_over_seeds_matches_the_raw_scenarios():
     assert fine["mujoco_fine_tuned"]["n"] == 20
     change = [x["mujoco_fine_tuned"] - x["mujoco_tuned"] for x in losses]  # fine-tuned against kinematic-tuned
     assert fine["mujoco_fine_vs_tuned_loss_change"]["per_seed"] == change
-    assert fine["mujoco_fine_vs_tuned"] == _paired(*(np.concatenate([r[c] for r in raw]) for c in cells[3:]))
+    assert fine["mujoco_fine_vs_tuned"] == paired_difference(*(np.concatenate([r[c] for r in raw]) for c in cells[3:]))
     text = format_controllers_seeds(both)
     assert "seeds 0, 1 pooled" in text and "fine-tuned on C MuJoCo" in text and "mujoco_fine" in text
     assert "100 kinematic scenarios over 2 seeds, the first 10 of each seed's on C MuJoCo" in text

@@ -9,23 +9,26 @@ import numpy as np
 import pytest
 
 import jaxmobman as jm
-from jaxmobman import tuning as tu
-from jaxmobman.cli import main
+from jaxmobman.apps.cli import main
 from jaxmobman.plants import make_plant
-from jaxmobman.scenario import GeneratorConfig
+from jaxmobman.sim.scenario import GeneratorConfig
+from jaxmobman.tune import loss as tune_loss
+from jaxmobman.tune import params as tune_params
+from jaxmobman.tune import problem as tune_problem
+from jaxmobman.tune import runner as tune_runner
 
 
 def test_forward_mode_gradient_equals_reverse_mode(x64):
     base = jm.Gains()
     names = ("W", "K", "alpha_max", "obstacle_on", "obstacle_stop")  # positive, vector and chained thresholds
-    theta = tu.gains_to_theta(base, names)
+    theta = tune_params.gains_to_theta(base, names)
 
     def fn(th):  # a nonlinear scalar of the gains the parameters give
-        g = tu.theta_to_gains(base, th)
+        g = tune_params.theta_to_gains(base, th)
         smooth = jnp.sum(jnp.sin(g.W)) * jnp.sum(g.K**1.5)
         return smooth + g.alpha_max * jnp.exp(g.obstacle_on) / (1 + g.obstacle_stop**2)
 
-    value, grad = jax.jit(lambda th: tu.forward_value_and_grad(fn, th))(theta)
+    value, grad = jax.jit(lambda th: tune_problem.forward_value_and_grad(fn, th))(theta)
     value_rev, grad_rev = jax.value_and_grad(fn)(theta)
     assert float(value) == pytest.approx(float(value_rev), rel=1e-12)
     assert set(grad) == set(names)
@@ -38,11 +41,11 @@ def test_forward_mode_gradient_equals_reverse_mode(x64):
 @pytest.mark.slow  # about a minute and a half: MJX's forward-mode program compiles slowly
 def test_mjx_gradient_matches_finite_differences(key):
     robot, base = jm.Robot(), jm.Gains()
-    problem = tu.Problem(plant=make_plant("mjx", robot))
+    problem = tune_problem.Problem(plant=make_plant("mjx", robot))
     batch = jm.random_scenarios(key, 2, GeneratorConfig(horizon=40, aggressiveness=0.9), robot)
-    theta = tu.gains_to_theta(base, ("alpha_max",))
-    loss, grad = tu.loss_and_grad(problem, robot, base, theta, batch)
-    f = jax.jit(lambda th: tu.batch_loss(problem, robot, base, th, batch))
+    theta = tune_params.gains_to_theta(base, ("alpha_max",))
+    loss, grad = tune_problem.loss_and_grad(problem, robot, base, theta, batch)
+    f = jax.jit(lambda th: tune_problem.batch_loss(problem, robot, base, th, batch))
     eps = 1e-2
     up = float(f({"alpha_max": theta["alpha_max"] + eps}))
     down = float(f({"alpha_max": theta["alpha_max"] - eps}))
@@ -54,21 +57,23 @@ def test_mjx_gradient_matches_finite_differences(key):
 
 def test_problem_knows_how_each_tier_is_differentiated():
     robot = jm.Robot()
-    assert tu.Problem().gradient_mode == "reverse"
-    assert tu.Problem(plant=make_plant("mjx", robot)).gradient_mode == "forward"
-    mujoco = tu.Problem(plant=make_plant("mujoco", robot))
+    assert tune_problem.Problem().gradient_mode == "reverse"
+    assert tune_problem.Problem(plant=make_plant("mjx", robot)).gradient_mode == "forward"
+    mujoco = tune_problem.Problem(plant=make_plant("mujoco", robot))
     assert mujoco.gradient_mode is None and mujoco.tier == "mujoco"
     assert len(mujoco.chunking()[1]) == 1  # C MuJoCo's callbacks from one JAX device
     with pytest.raises(ValueError, match="mujoco tier is not differentiable"):
-        tu.tune(tu.TuneConfig(method="grad", n_train=4, n_val=4, batch_size=4), "unused", problem=mujoco)
+        tune_runner.tune(
+            tune_runner.TuneConfig(method="grad", n_train=4, n_val=4, batch_size=4), "unused", problem=mujoco
+        )
 
 
 def test_mjx_gradients_refuse_a_batch_mjx_stalls_on(tmp_path):
-    mjx = tu.Problem(plant=make_plant("mjx", jm.Robot()))
-    config = tu.TuneConfig(method="grad", n_train=32, n_val=4, batch_size=32, horizon=10)
+    mjx = tune_problem.Problem(plant=make_plant("mjx", jm.Robot()))
+    config = tune_runner.TuneConfig(method="grad", n_train=32, n_val=4, batch_size=32, horizon=10)
     # One call of 32 scenarios x 7 tuned numbers = 224 pairs; 18 x 7 = 126 fit.
     with pytest.raises(ValueError, match=r"--batch-size 32 with 7 tuned numbers on the mjx tier.*224.*--batch-size 18"):
-        tu.tune(dataclasses.replace(config, splits=1), tmp_path, problem=mjx)
+        tune_runner.tune(dataclasses.replace(config, splits=1), tmp_path, problem=mjx)
 
 
 def test_cmaes_tunes_on_the_c_mujoco_tier_and_evaluates_there(tmp_path, capsys):
@@ -88,9 +93,11 @@ def test_cmaes_tunes_on_the_c_mujoco_tier_and_evaluates_there(tmp_path, capsys):
     # training and 4 validation ones) on that tier gives them, and the kinematic tier does not.
     robot = jm.Robot()
     test = jm.random_scenarios(jax.random.key(0), 4, GeneratorConfig(horizon=60), robot, start=12)
-    loss = tu.LossConfig(w_saturation=20.0)
-    physical = tu.evaluate(tu.Problem(plant=make_plant("mujoco", robot), loss=loss), robot, jm.Gains(), test)
-    kinematic = tu.evaluate(tu.Problem(loss=loss), robot, jm.Gains(), test)
+    loss = tune_loss.LossConfig(w_saturation=20.0)
+    physical = tune_problem.evaluate(
+        tune_problem.Problem(plant=make_plant("mujoco", robot), loss=loss), robot, jm.Gains(), test
+    )
+    kinematic = tune_problem.evaluate(tune_problem.Problem(loss=loss), robot, jm.Gains(), test)
     assert summary["loss"] == pytest.approx(physical["loss"], rel=1e-6)
     assert summary["loss"] != pytest.approx(kinematic["loss"], rel=1e-3)
     # A checkpoint of one tier does not resume on another.

@@ -2,7 +2,7 @@
 (one file each).
 
 ``DEFAULT_CONSTRAINTS`` are the paper's four, in the order of
-:data:`jaxmobman.potentials.CONSTRAINTS`: obstacle, the two joint limits, manipulability.
+:data:`jaxmobman.constraints.names.CONSTRAINTS`: obstacle, the two joint limits, manipulability.
 A user's constraint is any object with the :class:`Constraint` protocol's ``name``,
 ``indicator``, ``thresholds``, ``damper``, ``potential`` and ``gradient`` (a whole-body QP reads
 the first four only).

@@ -12,7 +12,7 @@ A constraint is an object with a ``name`` and, at a :class:`Context`:
   \omega]` this period. For this robot every damper bounds one input (the platform's obstacle
   clearance rate is :math:`-(n \cdot h)\,v`, O_p being the disc's centre; a joint's margin rate is
   its own rate), so a set of constraints gives a box on u: the form
-  :func:`jaxmobman.qp.solve_box_qp` solves.
+  :func:`jaxmobman.core.boxqp.solve_box_qp` solves.
 
 :func:`make_context` computes the context once per control step, from q alone, so it can be
 differentiated (the reference form of the control law takes ``jax.jacobian`` of the potentials
@@ -26,10 +26,11 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import jax
 import jax.numpy as jnp
 
-from jaxmobman._util import cotangent_fence, safe_div, safe_sqrt
-from jaxmobman.kinematics import ArmTerms, arm_terms, manipulability_minors
-from jaxmobman.potentials import FAR
-from jaxmobman.robot import Robot
+from jaxmobman.constraints.names import FAR
+from jaxmobman.core.fences import cotangent_fence
+from jaxmobman.core.numerics import safe_div, safe_sqrt
+from jaxmobman.model.kinematics import ArmTerms, arm_terms, manipulability_minors
+from jaxmobman.model.robot import Robot
 
 
 class Context(NamedTuple):
@@ -52,7 +53,7 @@ class Context(NamedTuple):
 def make_context(
     robot: Robot, gains, q: jax.Array, obstacles: jax.Array, mask: jax.Array, arm: ArmTerms | None = None
 ) -> Context:
-    """The :class:`Context` at configuration ``q`` (7,) (``arm``: :func:`~jaxmobman.kinematics.arm_terms`
+    """The :class:`Context` at configuration ``q`` (7,) (``arm``: :func:`~jaxmobman.model.kinematics.arm_terms`
     of q when the caller has it), written on scalars and differentiable in q."""
     arm = arm_terms(robot, q) if arm is None else arm
     dx = q[2] - obstacles[:, 0]

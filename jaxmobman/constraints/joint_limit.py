@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxmobman.constraints.base import Bounds, Context
-from jaxmobman.setpoint import approach_ramp
+from jaxmobman.model.setpoint import approach_ramp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,10 +22,10 @@ class JointLimitConstraint:
 
     Potential (``barrier=True``): the C² barrier
     :math:`\varphi(q_j - q_j^{lo}) + \varphi(q_j^{hi} - q_j)` of
-    :func:`~jaxmobman.potentials.joint_limit_barrier`, zero beyond ``Gains.joint_influence`` of
+    :func:`~jaxmobman.constraints.reference.joint_limit_barrier`, zero beyond ``Gains.joint_influence`` of
     both limits; (``barrier=False``, the 2006 form here) the bowl :math:`s^2/\max(1 - s^2, 0.05)`,
     :math:`s` the joint's offset from mid-range over the half-range
-    (:func:`~jaxmobman.potentials.joint_limit_bowl`), whose gradient jumps 20-fold 0.063 rad from
+    (:func:`~jaxmobman.constraints.reference.joint_limit_bowl`), whose gradient jumps 20-fold 0.063 rad from
     the limit. Its gradient has the one partial in :math:`q_j`.
     """
 

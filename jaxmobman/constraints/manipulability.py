@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxmobman.constraints.base import Context
-from jaxmobman.kinematics import manipulability_minors
+from jaxmobman.model.kinematics import manipulability_minors
 
 
 @dataclasses.dataclass(frozen=True)
@@ -18,9 +18,9 @@ class ManipulabilityConstraint:
     ``Gains.manipulability_on`` / ``manipulability_off``. No damper: a whole-body QP keeps
     manipulability through its objective, not a bound.
 
-    Potential (:func:`~jaxmobman.potentials.manipulability_potential`):
+    Potential (:func:`~jaxmobman.constraints.reference.manipulability_potential`):
     :math:`P_w = -\tfrac12\log(\det(\bar J\bar J^T) + \epsilon) - \tfrac12\log(w_b^2 + \epsilon)`,
-    written on the minors of :math:`\bar J` (:func:`~jaxmobman.kinematics.manipulability_minors`);
+    written on the minors of :math:`\bar J` (:func:`~jaxmobman.model.kinematics.manipulability_minors`);
     it depends on qb1 and qb2 only.
     """
 

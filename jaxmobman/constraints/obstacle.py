@@ -7,9 +7,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxmobman._util import ordered_sum, safe_div
 from jaxmobman.constraints.base import Bounds, Context
-from jaxmobman.setpoint import approach_ramp
+from jaxmobman.core.numerics import ordered_sum, safe_div
+from jaxmobman.model.setpoint import approach_ramp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,7 +24,7 @@ class ObstacleConstraint:
     QP controllers, :math:`\dot c_k \ge -u_{max,v}\,\rho(c_k)`.
 
     Potential: the low-obstacle repulsion :math:`P_{obs} = \sum_k \varphi(c_k)` of the platform
-    centre, :math:`\varphi` the C² barrier of :func:`~jaxmobman.potentials.obstacle_barrier`
+    centre, :math:`\varphi` the C² barrier of :func:`~jaxmobman.constraints.reference.obstacle_barrier`
     (influence ``Gains.obstacle_influence``); its gradient
     :math:`\partial P/\partial(x, y) = \sum_k \varphi'(c_k)\,n_k`. :meth:`slopes` gives the
     :math:`\varphi'(c_k)` the paper's tangential component is made of.

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from jaxmobman.controllers.paper import PaperController
 from jaxmobman.controllers.protocol import Controller, check_controller, constraint_names
-from jaxmobman.controllers.qp import PaperQP, QPState, WholeBodyQP, solve_task_qp
+from jaxmobman.controllers.wholebody import PaperQP, QPState, WholeBodyQP, solve_task_qp
 
 #: Controller names :func:`make_controller` knows.
 CONTROLLERS = ("paper", "paper-2006", "qp", "paper-qp")

@@ -2,10 +2,10 @@ r"""The controller of Padois, Fourquet & Chiron (2006) as an init/step pair: :cl
 (``"paper"``, and ``"paper-2006"`` with every switch of :data:`FIXES` off) and its matrix form
 :class:`ReferenceController`.
 
-Its gains, states and the equations it is made of (:func:`~jaxmobman.control.alpha_scale`,
-:func:`~jaxmobman.control.tangential_command`, :func:`~jaxmobman.control.acceleration_alpha`)
-are in :mod:`jaxmobman.control`; the constraints it arbitrates in :mod:`jaxmobman.constraints`;
-the two linear-algebra forms its law is written in, once, in :mod:`jaxmobman.linalg`.
+Its gains, states and the equations it is made of (:func:`~jaxmobman.model.law.alpha_scale`,
+:func:`~jaxmobman.model.law.tangential_command`, :func:`~jaxmobman.model.law.acceleration_alpha`)
+are in :mod:`jaxmobman.model.law`; the constraints it arbitrates in :mod:`jaxmobman.constraints`;
+the two linear-algebra forms its law is written in, once, in :mod:`jaxmobman.model.linalg`.
 """
 
 from __future__ import annotations
@@ -16,8 +16,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from jaxmobman import arbitration, constraints, linalg, setpoint
-from jaxmobman._util import cotangent_fence, ordered_sum, safe_div, safe_norm
+from jaxmobman import constraints
 from jaxmobman.constraints import (
     Context,
     JointLimitConstraint,
@@ -25,19 +24,15 @@ from jaxmobman.constraints import (
     ObstacleConstraint,
     make_context,
 )
-from jaxmobman.control import (
-    ControllerState,
-    ControlOutput,
-    Gains,
-    LawTerms,
-    acceleration_alpha,
-    alpha_scale,
-    platform_tangent_input,
-    tangential_command,
-)
-from jaxmobman.kinematics import ArmTerms, arm_terms, end_effector, end_effector_xy
-from jaxmobman.linalg import add
-from jaxmobman.robot import Robot
+from jaxmobman.controllers.state import ControllerState, ControlOutput, LawTerms
+from jaxmobman.core.fences import cotangent_fence
+from jaxmobman.core.numerics import ordered_sum, safe_div, safe_norm
+from jaxmobman.model import arbitration, linalg, setpoint
+from jaxmobman.model.gains import Gains
+from jaxmobman.model.kinematics import ArmTerms, arm_terms, end_effector, end_effector_xy
+from jaxmobman.model.law import acceleration_alpha, alpha_scale, platform_tangent_input, tangential_command
+from jaxmobman.model.linalg import add
+from jaxmobman.model.robot import Robot
 
 #: The named improvements on the 2006 form, each a boolean field of :class:`PaperController`.
 FIXES = (
@@ -69,9 +64,9 @@ class PaperController:
         limits and before manipulability, which stays the default constraint (last).
       switch_temperature: None (default) for the exact arbitration; a positive temperature gives
         the discrete choice of the active constraint a straight-through soft gradient (forward
-        values unchanged; see :mod:`jaxmobman.arbitration`). Used by gain tuning.
+        values unchanged; see :mod:`jaxmobman.model.arbitration`). Used by gain tuning.
       joint_barrier: the C² joint-limit barrier
-        (:func:`~jaxmobman.potentials.joint_limit_barrier`) instead of the bowl
+        (:func:`~jaxmobman.constraints.reference.joint_limit_barrier`) instead of the bowl
         :math:`s^2/\max(1 - s^2, 0.05)`, whose gradient jumps 20-fold 0.063 rad from the limit.
       directional_slowing: the set-point filter bounds the part of the operator's motion that
         drives the platform towards an obstacle or a joint towards its limit by the damped rated
@@ -97,7 +92,7 @@ class PaperController:
         :math:`\bar J^\star`); the end-effector then falls behind for a step and the feedback
         term catches up. How often it acts is recorded (``accel_guard_fraction``).
       arm_manipulability: the manipulability indicator :math:`\min(w, |w_b|)`, which sees the
-        arm's own singularity (:func:`~jaxmobman.potentials.manipulability_indicator`). Manipulability is
+        arm's own singularity (:func:`~jaxmobman.constraints.reference.manipulability_indicator`). Manipulability is
         the default constraint, active whenever no other is, so its indicator changes no command:
         it makes the recorded indicators (and a study of how close to singular the system runs)
         honest.
@@ -115,7 +110,7 @@ class PaperController:
     arm_manipulability: bool = True
     extra_constraints: tuple = ()
 
-    #: The linear-algebra form :meth:`law_terms` is computed in (:mod:`jaxmobman.linalg`).
+    #: The linear-algebra form :meth:`law_terms` is computed in (:mod:`jaxmobman.model.linalg`).
     form: ClassVar = linalg.SCALAR
 
     @classmethod
@@ -164,7 +159,7 @@ class PaperController:
         )
 
     def measure(self, robot: Robot, q: jax.Array) -> ArmTerms:
-        """The trigonometric terms of ``q`` (7,) the step needs (:func:`~jaxmobman.kinematics.arm_terms`)."""
+        """The trigonometric terms of ``q`` (7,) the step needs (:func:`~jaxmobman.model.kinematics.arm_terms`)."""
         return arm_terms(robot, self.form.configuration(q))
 
     def step(
@@ -212,10 +207,10 @@ class PaperController:
         """Everything one control period computes before the alpha scaling (see :meth:`step`).
 
         The paper's terms are written here once, on the operations of the controller's
-        linear-algebra ``form`` (:mod:`jaxmobman.linalg`): :data:`~jaxmobman.linalg.SCALAR` for
+        linear-algebra ``form`` (:mod:`jaxmobman.model.linalg`): :data:`~jaxmobman.model.linalg.SCALAR` for
         this class (every small matrix as its scalar entries and every gradient derived by hand,
         so ``vmap`` over scenarios gives elementwise operations XLA fuses into a few vectorised
-        loops), :data:`~jaxmobman.linalg.MATRIX` for :class:`ReferenceController` (matrices and
+        loops), :data:`~jaxmobman.model.linalg.MATRIX` for :class:`ReferenceController` (matrices and
         ``jax.jacobian``); the tests check that both give the same trajectories.
         """
         form = self.form
@@ -284,7 +279,7 @@ class PaperController:
         r"""``(u_t, sign)``: the inputs (4,) that steer the platform along
         :math:`w_{obs}\sum_k |\varphi'(c_k)|\,t_k`, :math:`t_k = s_k\,\mathrm{rot}_{90}(n_k)`
         (:func:`platform_tangent_input`), and the sides :math:`s_k` (K,): chosen along the travel
-        (:func:`~jaxmobman.potentials.choose_tangent_sign`) outside an obstacle's influence,
+        (:func:`~jaxmobman.constraints.reference.choose_tangent_sign`) outside an obstacle's influence,
         frozen inside it. Zero with no obstacle constraint."""
         index = self._obstacle_index()
         if index is None:
@@ -309,7 +304,7 @@ class PaperController:
     @property
     def constraints(self) -> tuple:
         """The constraints in arbitration order: the paper's four
-        (:data:`jaxmobman.potentials.CONSTRAINTS`), the joint-limit potentials as ``joint_barrier``
+        (:data:`jaxmobman.constraints.names.CONSTRAINTS`), the joint-limit potentials as ``joint_barrier``
         and the manipulability indicator as ``arm_manipulability`` select, with
         ``extra_constraints`` before manipulability (the default constraint, last)."""
         return (
@@ -360,7 +355,7 @@ class PaperController:
         :math:`u^+_i/u_{max,i}` for :math:`\rho_i > 0` and :math:`|u^-_i|/u_{max,i}` for
         :math:`\rho_i < 0` (the paper's slowing of the operational movement as the potential
         rises, on the offending component alone), then clipped into ``speed_margin`` times the
-        bounds (:func:`~jaxmobman.setpoint.set_rate`). So the part of the operator's motion that
+        bounds (:func:`~jaxmobman.model.setpoint.set_rate`). So the part of the operator's motion that
         drives into a safety constraint falls from the activation threshold and is zero at the
         stop margin, with no floor, while the motion along the obstacle and away from it keeps
         its full speed. The identity when ``directional_slowing`` is off.
@@ -464,12 +459,12 @@ class PaperController:
 class ReferenceController(PaperController):
     """The same controller as :class:`PaperController`, in the form the paper writes it.
 
-    :meth:`~PaperController.law_terms` in :data:`~jaxmobman.linalg.MATRIX` form: J̄ (2, 4),
+    :meth:`~PaperController.law_terms` in :data:`~jaxmobman.model.linalg.MATRIX` form: J̄ (2, 4),
     J̄* (4, 2), S (7, 4), I - J̄*J̄ (4, 4) as matrices and ∇P by ``jax.jacobian`` of the
     constraints' potentials, where :class:`PaperController` writes every entry out and uses the
     hand-derived gradients. Slower under ``vmap`` on CPU (tiny matrices innermost); it is kept as
     the readable reference the fast form is tested against, and accepts a full (4, 4) ``Mx``
-    through :func:`~jaxmobman.kinematics.weighted_pinv`.
+    through :func:`~jaxmobman.model.kinematics.weighted_pinv`.
     """
 
     form: ClassVar = linalg.MATRIX

@@ -6,8 +6,9 @@ from typing import Any, Protocol, runtime_checkable
 
 import jax
 
-from jaxmobman.control import ControlOutput, Gains
-from jaxmobman.robot import Robot
+from jaxmobman.controllers.state import ControlOutput
+from jaxmobman.model.gains import Gains
+from jaxmobman.model.robot import Robot
 
 
 @runtime_checkable

@@ -16,9 +16,9 @@ from typing import Any
 
 import jax
 
+from jaxmobman.model.robot import Robot
 from jaxmobman.plants.kinematic import KinematicPlant, PlantState, actuator_ratings, actuators_to_u, u_to_actuators
 from jaxmobman.plants.protocol import Plant, PlantOutput
-from jaxmobman.robot import Robot
 
 #: The tier names, in the order the CLI lists them.
 TIERS = ("kinematic", "mjx", "mujoco")

@@ -31,10 +31,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxmobman import trig
-from jaxmobman._util import unstack
+from jaxmobman.core import trig
+from jaxmobman.core.numerics import unstack
+from jaxmobman.model.robot import Robot
 from jaxmobman.plants.protocol import PlantOutput
-from jaxmobman.robot import Robot
 
 
 class PlantState(NamedTuple):
@@ -84,7 +84,9 @@ def unicycle_step_xy(x, y, theta, v, omega, h: float):
 class KinematicPlant:
     """Kinematic tier: PI-controlled first-order motors and exact nonholonomic integration.
 
-    Attributes (static configuration; a change recompiles):
+    Every attribute is static configuration: a change recompiles.
+
+    Attributes:
       substeps: low-level loop steps per control period (the loops run this much faster).
       motor_tau: [s] mechanical time constant of each motor.
       kp: proportional gain of the velocity loops (dimensionless).

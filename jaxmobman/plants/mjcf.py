@@ -1,11 +1,11 @@
-"""The MJCF of :class:`~jaxmobman.robot.Robot`: the one physical model both engines step (see
+"""The MJCF of :class:`~jaxmobman.model.robot.Robot`: the one physical model both engines step (see
 :mod:`jaxmobman.plants.physical` for the model's description)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from jaxmobman.robot import Robot
+from jaxmobman.model.robot import Robot
 
 CHASSIS_MASS = 20.0  # [kg]
 WHEEL_MASS = 2.0  # [kg] each

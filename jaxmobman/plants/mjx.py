@@ -8,14 +8,14 @@ from functools import cached_property
 import jax
 import jax.numpy as jnp
 
+from jaxmobman.model.robot import Robot
 from jaxmobman.plants.kinematic import u_to_actuators
-from jaxmobman.plants.physical import PhysicsState, _mjx, _PhysicalPlant
+from jaxmobman.plants.physical import PhysicalPlantBase, PhysicsState, import_mjx
 from jaxmobman.plants.protocol import PlantOutput
-from jaxmobman.robot import Robot
 
 
 @dataclasses.dataclass(frozen=True)
-class MJXPlant(_PhysicalPlant):
+class MJXPlant(PhysicalPlantBase):
     """Dynamics tier on MJX: the physics substeps of a control period run in a ``lax.scan``.
 
     Jittable, vmappable and differentiable (gradients flow through the physics into the gains; see
@@ -32,7 +32,7 @@ class MJXPlant(_PhysicalPlant):
     @cached_property
     def mjx_model(self):
         """The MJX model (``mjx.Model``)."""
-        mjx = _mjx()
+        mjx = import_mjx()
 
         with jax.numpy_rank_promotion("allow"):
             return mjx.put_model(self.mj_model)
@@ -41,7 +41,7 @@ class MJXPlant(_PhysicalPlant):
         """Hold the servo references of ``u`` (4,) for one control period ``dt`` [s]. The plant's own
         robot maps u to the actuators, as it built the physics (``robot`` is not read)."""
         del robot
-        mjx = _mjx()
+        mjx = import_mjx()
 
         n = self.substeps(dt)
         model = self.mjx_model

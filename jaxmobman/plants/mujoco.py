@@ -12,14 +12,14 @@ from typing import ClassVar
 import jax
 import numpy as np
 
+from jaxmobman.model.robot import Robot
 from jaxmobman.plants.kinematic import u_to_actuators
-from jaxmobman.plants.physical import PhysicsState, _PhysicalPlant
+from jaxmobman.plants.physical import PhysicalPlantBase, PhysicsState
 from jaxmobman.plants.protocol import PlantOutput
-from jaxmobman.robot import Robot
 
 
 @dataclasses.dataclass(frozen=True)
-class MujocoPlant(_PhysicalPlant):
+class MujocoPlant(PhysicalPlantBase):
     """Dynamics tier on C MuJoCo: ``mujoco.rollout`` advances the whole batch one control period
     per call, from a ``jax.pure_callback`` in the rollout's scan.
 

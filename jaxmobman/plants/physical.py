@@ -1,8 +1,8 @@
 r"""The dynamics tier: the robot as a physical model, stepped by MJX or by C MuJoCo, under the same controller.
 
-One MJCF, generated from :class:`~jaxmobman.robot.Robot` (:func:`robot_mjcf`), serves both engines,
+One MJCF, generated from :class:`~jaxmobman.model.robot.Robot` (:func:`robot_mjcf`), serves both engines,
 and both plants have the kinematic plant's ``init(robot, q0)`` / ``step(robot, state, u, dt)``
-signature, so :func:`jaxmobman.closed_loop.rollout`, the sweeps and the metrics run on them unchanged:
+signature, so :func:`jaxmobman.sim.rollout.rollout`, the sweeps and the metrics run on them unchanged:
 
 - :class:`MJXPlant` steps the model with ``mujoco.mjx`` inside the rollout's ``lax.scan`` (physics
   substeps in an inner scan): jittable, vmappable and differentiable end to end.
@@ -56,9 +56,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmobman.model.robot import Robot
 from jaxmobman.plants.mjcf import ACTUATORS, SATURATION_SLACK, WHEELS, robot_mjcf, servo_settings
 from jaxmobman.plants.protocol import PlantOutput
-from jaxmobman.robot import Robot
 
 
 class PhysicsState(NamedTuple):
@@ -91,7 +91,7 @@ class _Layout(NamedTuple):
         return _Layout(base[0], base[1], tuple(h[0] for h in hinges), tuple(h[1] for h in hinges))
 
 
-def _mjx():
+def import_mjx():
     """``mujoco.mjx``, imported without its notice that the optional Warp backend is missing
     (MJX prints it to stdout; jaxmobman uses MJX's JAX implementation)."""
     import contextlib
@@ -137,10 +137,12 @@ def _qpos_of(layout: _Layout, nq: int, robot_r: float, q: jax.Array) -> jax.Arra
 
 
 @dataclasses.dataclass(frozen=True)
-class _PhysicalPlant:
+class PhysicalPlantBase:
     """What the MJX and the C MuJoCo plants share: configuration, model, init and read-back.
 
-    Attributes (static; a change recompiles, and two plants with equal settings share programs):
+    Every attribute is static: a change recompiles, and two plants with equal settings share programs.
+
+    Attributes:
       robot: the geometry the model is built from (defaults when None). Pass the same robot to
         ``step``: the plant's physics use this one.
       timestep: [s] physics step; the control period must be a whole number of them.

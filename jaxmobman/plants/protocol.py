@@ -6,7 +6,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import jax
 
-from jaxmobman.robot import Robot
+from jaxmobman.model.robot import Robot
 
 
 class PlantOutput(NamedTuple):
@@ -21,7 +21,7 @@ class Plant(Protocol):
     """A plant as a pure ``init``/``step`` pair (hashable: a static argument of the jitted rollout).
 
     Every plant's state exposes the configuration as ``q`` (7,). A physical plant builds its model
-    from the :class:`~jaxmobman.robot.Robot` it was made with and steps that robot whatever
+    from the :class:`~jaxmobman.model.robot.Robot` it was made with and steps that robot whatever
     ``robot`` it is handed (see :func:`jaxmobman.plants.check_robot`); the kinematic plant reads the
     traced ``robot`` (so gradients flow into its geometry).
     """

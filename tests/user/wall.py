@@ -14,9 +14,9 @@ import dataclasses
 import jax.numpy as jnp
 
 from jaxmobman.constraints import DEFAULT_CONSTRAINTS, Bounds
+from jaxmobman.constraints.reference import obstacle_barrier
 from jaxmobman.controllers import PaperController, WholeBodyQP
-from jaxmobman.potentials import obstacle_barrier
-from jaxmobman.setpoint import approach_ramp
+from jaxmobman.model.setpoint import approach_ramp
 
 
 @dataclasses.dataclass(frozen=True)

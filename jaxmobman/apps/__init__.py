@@ -1,0 +1,1 @@
+"""Applications: the command line, live teleoperation, the throughput bench."""

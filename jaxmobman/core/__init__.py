@@ -1,0 +1,1 @@
+"""Numerics, pytree dataclasses, checks, trig, the small QP solver (jax/numpy only)."""

@@ -1,0 +1,1 @@
+"""Metrics, statistics, sweeps, sim-to-sim comparison."""

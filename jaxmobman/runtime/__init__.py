@@ -1,0 +1,1 @@
+"""Devices, compile cache, compiled programs, distributed runs, locks, safe and atomic files."""

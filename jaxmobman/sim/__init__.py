@@ -1,0 +1,1 @@
+"""Rollouts, batching, scenarios and their files."""

@@ -1,0 +1,1 @@
+"""Every study: importable, runnable, tested in-process."""

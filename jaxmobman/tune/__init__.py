@@ -1,0 +1,1 @@
+"""Gain tuning: loss, parameters, problem, methods, the runner."""
