@@ -66,11 +66,16 @@ def sim_to_sim() -> str:
     r = _record("sim_to_sim/report.json")
     tiers = r["tiers"]
     cells = ", ".join(f"{t} {tiers[t]['summary']['success_rate']:.4f}" for t in tiers)
-    others = [t for t in tiers if "deviation" in tiers[t]]
-    gap = ", ".join(f"{tiers[t]['deviation']['max_m'] * 100:.1f} cm on {t}" for t in others)
+    gap = ", ".join(
+        f"{t} {tiers[t]['deviation']['scenario_max_median_m'] * 100:.1f} / "
+        f"{tiers[t]['deviation']['scenario_max_p95_m'] * 100:.1f} cm"
+        for t in tiers
+        if "deviation" in tiers[t]
+    )
     return (
-        f"- **Sim-to-sim**: the same {r['n']:,} scenarios on each tier, success {cells}; the largest end-effector "
-        f"deviation from the kinematic tier {gap} ([benchmarks/sim-to-sim](docs/benchmarks/sim-to-sim.md))."
+        f"- **Sim-to-sim**: the same {r['n']:,} scenarios on each tier, success {cells}; a scenario's largest "
+        f"end-effector deviation from the kinematic tier, median / p95: {gap} "
+        "([benchmarks/sim-to-sim](docs/benchmarks/sim-to-sim.md))."
     )
 
 

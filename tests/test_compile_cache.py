@@ -50,6 +50,7 @@ def test_a_folder_that_cannot_be_written_is_refused(tmp_path):
     assert rc == 2 and "--compile-cache" in out and not (tmp_path / "c" / "summary.json").exists()
 
 
+@pytest.mark.slow  # two sweeps in fresh processes
 def test_a_folder_filled_without_a_size_limit_is_used(tmp_path):
     # JAX without a size limit writes programs without access-time files; with the limit its
     # eviction reads them and, missing, failed every write: nothing was ever cached there.
@@ -62,6 +63,7 @@ def test_a_folder_filled_without_a_size_limit_is_used(tmp_path):
     assert len(_entries(cache)) > 1 and (cache / "jit_other-0123-atime").exists()
 
 
+@pytest.mark.slow  # three fresh processes tracing and loading
 def test_a_traced_program_is_kept_and_loaded_without_tracing_again(tmp_path, monkeypatch):
     import jax
 

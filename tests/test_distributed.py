@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from cli_helpers import finish, start
 
+from jaxmobman.apps.cli import main
 from jaxmobman.eval.sweep import load_sweep
 
 ONE_DEVICE = {"JAXMOBMAN_HOST_DEVICES": "1"}
@@ -19,6 +20,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # three sweeps over jax.distributed
 def test_two_processes_give_the_single_process_results_bitwise(tmp_path):
     port = _free_port()
     coordinator = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
@@ -54,6 +56,10 @@ def test_two_processes_give_the_single_process_results_bitwise(tmp_path):
         (["--part", "0/2", "--num-processes", "2", "--process-id", "0", "--coordinator", "h:1"], "--part and the"),
     ],
 )
-def test_bad_distributed_flags_are_refused_by_name(tmp_path, flags, message):
-    rc, out = finish(start([*SWEEP, "--out", str(tmp_path / "x"), *flags], ONE_DEVICE))
-    assert rc == 2 and message in out, out[-2000:]
+def test_bad_distributed_flags_are_refused_by_name(tmp_path, flags, message, capsys):
+    # In this process: each is refused while the flags are read, before JAX is set up or any work.
+    with pytest.raises(SystemExit) as info:
+        main([*SWEEP, "--out", str(tmp_path / "x"), *flags])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and message in err, err[-2000:]
+    assert not (tmp_path / "x").exists()

@@ -120,6 +120,7 @@ def test_the_dynamics_tier_reads_its_pose_back_continuously():
     assert q[4] > 2 * np.pi
 
 
+@pytest.mark.slow  # two C MuJoCo sweeps
 def test_exceeding_the_wheel_torque_limit_is_reported_in_the_metrics(slow_scenarios):
     weak = MujocoPlant(torque_headroom=0.3)  # the wheels cannot give 30 % of the rated acceleration
     with jax.numpy_rank_promotion("allow"):
@@ -162,6 +163,7 @@ def test_bad_settings_are_refused_with_the_field_named():
         MujocoPlant(timestep=0.003).substeps(0.01)
 
 
+@pytest.mark.slow  # two tiers' rollouts; the record of docs/benchmarks/sim-to-sim runs it at size
 def test_sim_to_sim_report_on_shared_scenarios(slow_scenarios):
     sc = slow_scenarios[:4]
     report, arrays = compare_tiers(sc, ("kinematic", "mujoco"), log=lambda s: None)

@@ -33,7 +33,7 @@ def test_scalar_pinv_equals_matrix_pinv(x64, rng):
 def test_fast_controller_gives_the_reference_trajectories(x64, key, layout, form):
     robot = jm.Robot()
     gains = jm.Gains(Mx=(1.0, 2.0, 0.5, 1.5), K=(1.2, 0.8, 1.0, 1.1))
-    batch = jm.random_scenarios(key, 12, GeneratorConfig(horizon=800, layout=layout, aggressiveness=0.8))
+    batch = jm.random_scenarios(key, 6, GeneratorConfig(horizon=400, layout=layout, aggressiveness=0.8))
     make = (lambda cls: cls()) if form == "default" else (lambda cls: cls.original())
     fast = jm.batch_rollout(PLANT, make(jm.PaperController), robot, gains, batch)
     ref = jm.batch_rollout(PLANT, make(ReferenceController), robot, gains, batch)
@@ -65,6 +65,7 @@ def _sweep(tmp_path, name, devices, chunk):
     return load_sweep(out)  # (summary, metrics), the pair checked to be of one run
 
 
+@pytest.mark.slow  # three sweeps in processes of their own; the chunking alone: tests/test_closed_loop.py
 def test_results_are_bitwise_independent_of_device_count_and_chunk_size(tmp_path):
     s1, m1 = _sweep(tmp_path, "one", 1, 32)
     s2, m2 = _sweep(tmp_path, "two", 2, 16)

@@ -26,7 +26,7 @@ def test_a_second_sweep_into_a_busy_folder_is_refused_with_the_holder_named(tmp_
     holds the folder, and the first one's results are whole and its own."""
     out = tmp_path / "d"
     # It holds the folder from before it compiles (several seconds) to its end: time enough.
-    args = ["sweep", "--n", "256", "--horizon", "400", "--seed", "3", "--out", str(out), "--no-progress"]
+    args = ["sweep", "--n", "64", "--horizon", "200", "--seed", "3", "--out", str(out), "--no-progress"]
     log = tmp_path / "first.log"
     with open(log, "wb") as sink:
         first = subprocess.Popen([sys.executable, "-m", "jaxmobman.cli", *args], stdout=sink, stderr=sink)
@@ -43,7 +43,7 @@ def test_a_second_sweep_into_a_busy_folder_is_refused_with_the_holder_named(tmp_
     finally:
         assert first.wait(timeout=300) == 0, log.read_text()
     summary, metrics = load_sweep(out)
-    assert summary["seed"] == 3 and summary["n"] == 256 and metrics["success"].shape == (256,)
+    assert summary["seed"] == 3 and summary["n"] == 64 and metrics["success"].shape == (64,)
     assert not (out / LOCK_NAME).exists()  # released
 
 

@@ -78,18 +78,15 @@ def test_joystick_messages_move_the_robot_and_states_stream(running):
             welcome = await _recv(ws, "welcome")
             assert welcome["v"] == protocol.VERSION and welcome["tier"] == "kinematic"
             first = await _recv(ws, "state")
-            t0 = time.monotonic()
             await ws.send_str(json.dumps({"v": 1, "type": "joystick", "x": 1.0, "y": 0.0}))
             state = await _state_at(ws, first["t"] + 1.5)
-            elapsed = time.monotonic() - t0
             moved = state["xi"][0] - first["xi"][0]
             assert moved > 0.15, moved  # 0.3 m/s to the right for about 1.5 s, filtered
             assert state["speed_cmd"] == pytest.approx(welcome["max_speed"])
-            # Real time: the simulated clock kept up with the wall clock (within 20 %).
-            assert state["t"] - first["t"] == pytest.approx(elapsed, rel=0.2)
-            # The step's latency is reported (its figures are measured by benchmarks/teleop_latency.py,
-            # not asserted here: a loaded test machine is no measure of speed).
-            assert 0.0 < state["step_p99_s"] < 10.0
+            # The simulated clock is the steps taken; whether it keeps up with the wall clock is
+            # measured by benchmarks/teleop_latency.py, not asserted on a loaded test machine.
+            steps = state["step"] - first["step"]
+            assert steps > 0 and state["t"] - first["t"] == pytest.approx(steps * welcome["dt"], rel=1e-6)
 
     _run(main())
 
@@ -201,6 +198,17 @@ def test_a_recorded_session_replays_to_the_same_path(running):
     np.testing.assert_allclose(np.asarray(traj.xi), live_xi, atol=1e-5)
     np.testing.assert_allclose(np.asarray(traj.q), live_q, atol=1e-5)
     assert np.ptp(live_xi[:, 0]) > 0.1  # the robot did move
+
+
+def test_the_state_reports_the_latest_step_time_and_the_99th_percentile_of_the_last_thousand():
+    session = LiveSession(jm.KinematicPlant())
+    session.step()
+    times = np.linspace(0.001, 0.1, 1200)  # more than the thousand kept
+    session.latencies.clear()
+    session.latencies.extend(times)
+    state = session.state()
+    assert state["step_s"] == pytest.approx(0.1)
+    assert state["step_p99_s"] == pytest.approx(np.percentile(times[-1000:], 99))
 
 
 def test_the_session_refuses_obstacle_edits_it_cannot_do():

@@ -83,6 +83,7 @@ def test_straight_through_relaxation_keeps_the_forward_values(key):
         jm.PaperController(switch_temperature=-1.0)
 
 
+@pytest.mark.slow  # a gradient through whole rollouts from singular starts; tests/test_control.py checks each step's
 def test_no_nan_gradient_at_singular_or_touching_states():
     robot, base = jm.Robot(), jm.Gains()
     q0 = jnp.asarray(
@@ -417,9 +418,11 @@ def test_backtracking_returns_to_the_best_gains_with_half_the_step(tmp_path):
     "method, backtrack, clip, correction",
     [
         ("grad", False, 0.0, 0.0),
-        ("grad", True, 0.0, 0.0),
-        ("grad", False, 0.5, 0.0),
-        ("grad", False, 0.0, 0.9),
+        # The backtracking, clipping and correction variants resume through the same loop as plain
+        # gradients; the default run keeps the plain one, the slow run each variant.
+        pytest.param("grad", True, 0.0, 0.0, marks=pytest.mark.slow),
+        pytest.param("grad", False, 0.5, 0.0, marks=pytest.mark.slow),
+        pytest.param("grad", False, 0.0, 0.9, marks=pytest.mark.slow),
         ("smoothed", False, 0.0, 0.0),
         ("random", False, 0.0, 0.0),
         pytest.param("cmaes", False, 0.0, 0.0, marks=pytest.mark.slow),

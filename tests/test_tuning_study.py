@@ -1,5 +1,6 @@
 """The tuning study's aggregate: intervals over seeds, pooled success, the gradient's reach."""
 
+import importlib.util
 import json
 import math
 import os
@@ -136,13 +137,21 @@ def test_precision_gap_separates_scenarios_on_another_trajectory():
     assert "1 of 4 scenarios on another trajectory" in text and "max 2" in text
 
 
-def _refusal(script: str, *flags: str) -> str:
+def _experiment(script: str):
+    """``experiments/<script>`` as a module (its ``main(argv)`` is run in this process)."""
+    spec = importlib.util.spec_from_file_location(f"experiments_{script[:-3]}", ROOT / "experiments" / script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _refusal(script: str, *flags: str, capsys) -> str:
     """The error ``experiments/<script>`` prints for ``flags``, after checking it exits with 2."""
-    bad = subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / script), *flags], capture_output=True, text=True, cwd=ROOT
-    )
-    assert bad.returncode == 2, (flags, bad.returncode, bad.stderr[-2000:])
-    return bad.stderr
+    with pytest.raises(SystemExit) as info:
+        _experiment(script).main(list(flags))
+    err = capsys.readouterr().err
+    assert info.value.code == 2, (flags, info.value.code, err[-2000:])
+    return err
 
 
 @pytest.mark.parametrize(
@@ -182,8 +191,8 @@ def _refusal(script: str, *flags: str) -> str:
         ("tune_controllers.py", ("--seeds", "0,1", "--pareto"), ("expected a single --seed with --pareto",)),
     ],
 )
-def test_experiment_refuses_bad_flags(script, flags, expected):
-    error = _refusal(script, *flags)
+def test_experiment_refuses_bad_flags(script, flags, expected, capsys):
+    error = _refusal(script, *flags, capsys=capsys)
     for text in expected:
         assert text in error
 
@@ -353,8 +362,14 @@ def test_tune_controllers_over_seeds_pools_them(tmp_path):
     seeds = [json.loads((tmp_path / f"seed{s}" / "controllers.json").read_text()) for s in (3, 5)]
     assert [r["seed"] for r in seeds] == [3, 5]
     pooled = json.loads((tmp_path / "controllers_seeds.json").read_text())
-    assert pooled == json.loads(json.dumps(pool_controllers(seeds)))  # what was written is the seeds pooled
-    assert pooled["controllers"]["paper"]["kinematic_defaults"]["n"] == 32
+    # The written pool counts every scenario of both seeds once (the pooling itself is checked
+    # against the raw scenarios in test_pooling_controllers_over_seeds_matches_the_raw_scenarios).
+    for key in ("kinematic_defaults", "kinematic_tuned"):
+        entries = [r["controllers"]["paper"][key] for r in seeds]
+        pool = pooled["controllers"]["paper"][key]
+        assert pool["n"] == sum(e["n"] for e in entries) == 32
+        successes = sum(round(e["success_rate"] * e["n"]) for e in entries)
+        assert pool["success_rate"] == pytest.approx(successes / pool["n"])
     assert (tmp_path / "controllers_seeds.png").exists() and "paired by seed" in run.stdout
 
 
@@ -377,7 +392,6 @@ def test_tune_controllers_runs_end_to_end(tmp_path):
         assert history["tier"] == "mujoco" and history["config"]["method"] == "cmaes"
         # fine-tuning starts from the kinematic-tuned gains
         assert history["initial_gains"] == json.loads((tmp_path / name / "gains.json").read_text())
-        assert (tmp_path / name / "gains.json").exists()
     assert "qp_task_weight" in result["controllers"]["qp"]["parameters"]
     assert (tmp_path / "controllers.png").exists()
 

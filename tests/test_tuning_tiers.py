@@ -76,6 +76,7 @@ def test_mjx_gradients_refuse_a_batch_mjx_stalls_on(tmp_path):
         tune_runner.tune(dataclasses.replace(config, splits=1), tmp_path, problem=mjx)
 
 
+@pytest.mark.slow  # CMA-ES generations on C MuJoCo
 def test_cmaes_tunes_on_the_c_mujoco_tier_and_evaluates_there(tmp_path, capsys):
     out = tmp_path / "mujoco"
     sizes = ["--n-train", "8", "--n-val", "4", "--n-test", "4", "--batch-size", "4", "--horizon", "60"]

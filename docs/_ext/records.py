@@ -12,7 +12,8 @@ the columns to show::
     ```
 
 A column ``rate(summary.success)`` shows the rate ``summary.success_rate`` with its 95 % interval
-``summary.success_ci95``; ``:headers:`` names the columns (default: the column specs).
+``summary.success_ci95``; ``:headers:`` names the columns (default: the column specs); ``:require: KEY`` keeps only the
+rows that hold ``KEY``.
 
 A record missing one of the provenance keys, a row key or a column fails the build (the site is
 built with warnings as errors), so a table can never show numbers its record does not hold."""
@@ -36,7 +37,7 @@ def _cell(value) -> str:
     if isinstance(value, bool) or value is None:
         return str(value)
     if isinstance(value, float):
-        return f"{value:.4g}"
+        return f"{value:,.0f}" if abs(value) >= 1e4 else f"{value:.4g}"
     if isinstance(value, (dict, list)):
         return json.dumps(value, separators=(", ", ": "))
     return str(value)
@@ -77,6 +78,7 @@ class RecordDirective(Directive):
         "columns": directives.unchanged_required,
         "key": directives.unchanged,
         "headers": directives.unchanged,
+        "require": directives.unchanged,
     }
 
     def run(self):
@@ -89,6 +91,8 @@ class RecordDirective(Directive):
                 items = list(rows.items())
             else:  # a list of rows, each labelled by its "label" when it has one
                 items = [(row.get("label") if isinstance(row, dict) else None, row) for row in rows]
+            if "require" in self.options:  # only the rows holding this key (a tier compared to the reference)
+                items = [(label, row) for label, row in items if self.options["require"] in row]
             key = self.options.get("key")
             names = [h.strip() for h in self.options.get("headers", "").split(",") if h.strip()] or columns
             if len(names) != len(columns):

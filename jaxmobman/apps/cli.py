@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=non_negative_float("--w-saturation"),
         default=0.0,
         help="weight of the torque-saturated fraction of steps in the loss (default 0; 20 with --tier mujoco keeps "
-        "CMA-ES from gains that run away there, see the README)",
+        "CMA-ES from gains that run away there: the documentation's tuning studies)",
     )
     tn.add_argument("--validate-every", type=positive_int("--validate-every"), default=10, help="default 10")
     tn.add_argument(

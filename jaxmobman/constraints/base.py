@@ -64,7 +64,7 @@ def make_context(
     minors = manipulability_minors(arm).minors
     det = sum(m * m for m in minors)
     # Read by every constraint's indicator, potential, gradient and damper: in reverse mode their
-    # cotangents are computed once (_util.cotangent_fence; README, performance).
+    # cotangents are computed once (jaxmobman.core.fences.cotangent_fence; the *Performance* guide).
     clearance, n_dot_h, manipulability, arm_manipulability, nx, ny = cotangent_fence(
         (clearance, nx * arm.c + ny * arm.s, safe_sqrt(det), jnp.abs(minors[0]), nx, ny)
     )

@@ -250,7 +250,7 @@ class PaperController:
 
         # The obstacle's tangential component, and u_red = (I - J̄*J̄) u0.
         u_t, sign = self._tangential_input(robot, gains, state, ctx, weights, filt.xi_dot_f)
-        # Fenced, its inputs and its result (_util.cotangent_fence): in reverse mode XLA otherwise
+        # Fenced, its inputs and its result (core.fences.cotangent_fence): in reverse mode XLA otherwise
         # recomputes their cotangents in every kernel of the projection that reads them.
         u_tan = tangential_command(
             *cotangent_fence((grad_n, u_t)), gains.K, gains.tangential_gain, self._tangent_eps(gains)
@@ -409,7 +409,7 @@ class PaperController:
     def _finish(self, robot: Robot, gains: Gains, state: ControllerState, law: LawTerms, dt: float):
         """alpha scaling, the control law u = u_p + alpha u_red, the last guard, and the outputs."""
         # Read by the alpha scaling, the acceleration bound, the law and both guards: in reverse
-        # mode their cotangents are computed once (_util.cotangent_fence; README, performance).
+        # mode their cotangents are computed once (core.fences.cotangent_fence; the Performance guide).
         u_p, u_red = cotangent_fence((law.u_p, law.u_red))
         if self.damped_alpha:
             a_scale = alpha_scale(u_p, u_red, law.bounds[1], law.bounds[0])

@@ -21,9 +21,10 @@ RA-L 2022), for this robot. The decision is the input :math:`u` (4) and a task s
   (:meth:`~jaxmobman.constraints.Constraint.damper`), all bounds on single inputs for this robot.
 
 Eliminating :math:`\delta = \nu - \bar J u` leaves a 4-variable box QP, solved by
-:func:`jaxmobman.core.boxqp.solve_box_qp_rows` (fixed-iteration interior point, every iterate inside the
-box). Where a damper asks more braking than the rated accelerations allow, the hardware wins:
-the damper's bound is moved to the nearest value the rated accelerations reach (the hardest
+:func:`jaxmobman.core.boxqp.solve_box_qp` (fixed-iteration interior point on the unrolled rows of
+:func:`~jaxmobman.core.boxqp.solve_box_qp_rows`, every iterate inside the box, implicit gradient).
+Where a damper asks more braking than the rated accelerations allow, the hardware wins: the
+damper's bound is moved to the nearest value the rated accelerations reach (the hardest
 braking), and the step is counted as ``infeasible``.
 
 Two controllers share this QP:

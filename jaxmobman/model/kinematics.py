@@ -27,7 +27,7 @@ class ArmTerms(NamedTuple):
 
     The controller's fast path works on these scalars instead of small matrices: under ``vmap``
     every operation on them is elementwise over the scenario axis, which XLA fuses into a few
-    vectorised loops (see ``PERF_NOTES`` in the README's performance section).
+    vectorised loops (the *Performance* guide).
     """
 
     c: jax.Array  # cos(theta)

@@ -96,7 +96,7 @@ class ScalarForm:
     name = "scalar"
 
     def configuration(self, q):
-        # One read of q: in reverse mode its cotangents are gathered once (_util.unstack).
+        # One read of q: in reverse mode its cotangents are gathered once (core.numerics.unstack).
         return q if isinstance(q, tuple) else unstack(q)
 
     def pseudo_inverse(self, robot, gains, q, arm):
@@ -108,7 +108,7 @@ class ScalarForm:
             for i in range(4)
         )
         # Read by most of the law: in reverse mode their cotangents are computed once (a gradient
-        # of the tuning loss 15-25 % faster here; _util.cotangent_fence).
+        # of the tuning loss 15-25 % faster here; core.fences.cotangent_fence).
         return cotangent_fence((jbar, jstar, null))
 
     def rows(self, matrix):

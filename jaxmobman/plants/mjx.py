@@ -18,8 +18,8 @@ from jaxmobman.plants.protocol import PlantOutput
 class MJXPlant(PhysicalPlantBase):
     """Dynamics tier on MJX: the physics substeps of a control period run in a ``lax.scan``.
 
-    Jittable, vmappable and differentiable (gradients flow through the physics into the gains; see
-    the README on which gradients are useful). On CPU keep at most 512 scenarios per device and
+    Jittable, vmappable and differentiable (gradients flow through the physics into the gains; the
+    tuning guide says which gradients are useful). On CPU keep at most 512 scenarios per device and
     call (MJX stalled at 768 and more in one call on this machine); the sweep caps its chunks so.
     """
 

@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache, on by default for the command line and the notebooks.
 
-A sweep, a tuning run or an MJX tier spends most of a short run compiling (XLA: 8-10 s for the
-kinematic sweep program on this machine's two cores, 30-40 s for MJX). The cache keeps every
+A sweep, a tuning run or an MJX tier spends most of a short run compiling (the documentation's
+*Performance* guide has the measured times). The cache keeps every
 compiled program on disk, keyed by the program, the JAX version, the devices and the XLA flags,
 so a second run of the same work loads it instead.
 

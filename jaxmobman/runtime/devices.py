@@ -47,8 +47,8 @@ def configure_runtime() -> None:
     compile_cache.enable()
 
 
-#: XLA flag that makes MJX on CPU about 4x faster here (PERF_NOTES; ``jaxmobman bench-dynamics``
-#: measures it) and slows the kinematic tier a little, so it is set for ``--tier mjx`` only.
+#: XLA flag that makes MJX on CPU several times faster and slows the kinematic tier a little
+#: (``make bench-dynamics``, ``benchmarks/dynamics.py``, measures both), so it is set for ``--tier mjx`` only.
 MJX_XLA_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 

@@ -1,9 +1,9 @@
 """Traced programs kept beside the compilation cache, so a warm sweep does not trace its step again.
 
-JAX's persistent compilation cache (:mod:`jaxmobman.runtime.compile_cache`) skips XLA's compilation, but a
-program is still traced and lowered in Python before the cache is read: about 0.6 s for the
-kinematic sweep, 3.7 s for the MJX one and about 3 s for the gradient of the tuning loss on this
-machine. A sweep's chunk program, the scenario generator and the tuning's programs (gradient,
+JAX's persistent compilation cache (:mod:`jaxmobman.runtime.compile_cache`) skips XLA's compilation,
+but a program is still traced and lowered in Python before the cache is read: seconds for the MJX
+sweep and the gradient of the tuning loss (the *Performance* guide has the measured times). A
+sweep's chunk program, the scenario generator and the tuning's programs (gradient,
 population losses, validation) are therefore exported once (``jax.export``, StableHLO) into
 ``<compilation cache>/programs/`` and loaded from there on the next run, which then only reads
 the compiled program. Within a process, a program loaded once is the same function afterwards.

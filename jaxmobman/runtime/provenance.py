@@ -28,20 +28,24 @@ def commit(root: str | Path | None = None) -> str:
     return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
 
 
-def machine() -> str:
-    """One line: the cores this process may use, the CPU model, and JAX's backend and devices."""
-    import jax
-
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or what :mod:`platform` knows of it."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
+    return cpu
+
+
+def machine() -> str:
+    """One line: the cores this process may use, the CPU model, and JAX's backend and devices."""
+    import jax
+
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{cores} cores ({cpu}), JAX {jax.__version__} on {jax.default_backend()} x{jax.device_count()}"
+    return f"{cores} cores ({cpu_model()}), JAX {jax.__version__} on {jax.default_backend()} x{jax.device_count()}"
 
 
 def command(argv: list[str] | None = None, program: str | None = None) -> str:

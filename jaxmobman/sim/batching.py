@@ -21,8 +21,8 @@ from jaxmobman.sim.scenario import Scenario
 DEFAULT_CHUNK = {"cpu": 256}
 #: Scenarios per chunk of a kinematic-tier sweep on CPU. A sweep streams its metrics (it keeps a
 #: block of rows, not the trajectories: :func:`jaxmobman.eval.metrics.rollout_metrics`), so its memory
-#: does not grow with the horizon, and 1024 ran fastest at every horizon measured (README,
-#: performance section).
+#: does not grow with the horizon, and 1024 ran fastest at every horizon measured (the
+#: *Performance* guide).
 CPU_SWEEP_CHUNK = 1024
 #: Scenarios per device of a chunk on an accelerator (GPU, TPU).
 ACCELERATOR_CHUNK_PER_DEVICE = 8192

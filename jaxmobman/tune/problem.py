@@ -80,7 +80,7 @@ class Problem:
     exact: Any = None  # the controller tuned (any jaxmobman.controllers.Controller); None: PaperController(priority)
     #: In reverse mode, compute the cotangents of the pseudo-inverse's entries once
     #: (:func:`jaxmobman.core.fences.cotangent_fence`): the same gradient to rounding, about a fifth
-    #: faster on XLA's CPU backend (README, performance); False for the program without them.
+    #: faster on XLA's CPU backend (the *Performance* guide); False for the program without them.
     fence_cotangents: bool = True
 
     def __post_init__(self):
@@ -191,7 +191,7 @@ def clipped_mean(grads: dict, quantile: float) -> tuple[dict, float]:
     scenario axis), each scaled down to norm at most ``clip``, the ``quantile`` of their norms
     (all of ``theta`` together).
 
-    A few scenarios of a batch carry most of its gradient (README, gain tuning: one of 256 held
+    A few scenarios of a batch carry most of its gradient (the gain-tuning studies: one of 256 held
     70 % of the squared norms at the defaults), so a minibatch's gradient points where its
     heaviest scenario does; bounding each scenario's weight trades that variance for a bias.
     Computed on the host in float64 from the whole minibatch, so it does not depend on how the
@@ -246,7 +246,7 @@ def _bound(fn: Callable, problem: Problem) -> Callable:
 def _kept(name: str, fn: Callable, problem: Problem, args: tuple, out_tree) -> Callable:
     """``fn(problem, *args)``'s program, kept in the program cache
     (:func:`jaxmobman.runtime.program_cache.load_or_export`), so that a warm run loads it instead of
-    tracing it again (about 3 s for the gradient of the default problem here); the C MuJoCo tier's
+    tracing it again (seconds for the gradient of the default problem); the C MuJoCo tier's
     programs (host callbacks) are traced as before."""
     bound = _bound(fn, problem)
     if problem.tier in HOST_CALLBACK_TIERS:

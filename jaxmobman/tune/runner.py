@@ -50,20 +50,20 @@ class TuneConfig:
       patience: validations without improvement before early stopping (0: never stop early).
       backtrack: (grad) at a validation that does not improve on the best, go back to the best
         gains so far, restart Adam (and its warm-up) there and halve its steps (off by default;
-        measured in the README's tuning study).
+        measured in the documentation's tuning studies).
       splits: each minibatch gradient (and each population) is computed in this many equal
         slices spread over the local devices; a fixed count keeps results independent of the
         number of devices.
       clip_scenarios: (grad) 0: the gradient of the minibatch's mean loss; q in (0, 1]: the mean
         of its scenarios' gradients, each clipped at the q-quantile of their norms
-        (:func:`clipped_mean`; measured in the README's tuning study).
+        (:func:`clipped_mean`; measured in the documentation's tuning studies).
       switch_correction: (grad) 0: off; q in (0, 1]: add to the exact-switch gradient a
         randomised-smoothing estimate of what it misses at the arbitration's switches
         (:func:`switch_correction`): each scenario of the minibatch is also rolled out at
         ``theta +- SMOOTHING eps_i`` along a direction of its own, its own gradient the control
         variate, and what the gradient missed clipped at the q-quantile of the minibatch's (1: not
         clipped). Two more forward rollouts per scenario, counted in the run's rollouts (measured
-        in the README's tuning study: no better than the plain gradient).
+        in the documentation's tuning studies: no better than the plain gradient).
     """
 
     method: str = "grad"
