@@ -93,7 +93,7 @@ def side_by_side_main(argv, prog: str, doc: str, run, out: str, **defaults) -> i
     chunk, repeats)`` on one device per core, as a sweep has, and writes its record."""
     import argparse
 
-    from jaxmobman.apps.argtypes import positive_int
+    from jaxmobman.runtime.argtypes import positive_int
     from jaxmobman.runtime.devices import configure_host_devices
 
     parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])

@@ -116,15 +116,15 @@ def measure_tier(tier: str, n: int, horizon: int, repeats: int, **settings) -> d
     import numpy as np
 
     import jaxmobman as jm
-    from jaxmobman.eval.sweep import sweep_function, tier_chunking
+    from jaxmobman.eval.sweep import sweep_function
     from jaxmobman.plants import make_plant
-    from jaxmobman.sim.batching import chunk_runner
+    from jaxmobman.sim.batching import chunk_runner, plant_chunking
 
     robot, gains = jm.Robot(), jm.Gains()
     scenarios = _scenarios(n, horizon)
     plant = make_plant(tier, robot, **settings)
     fn = sweep_function(plant, jm.PaperController(), scenarios.dt)
-    chunk, devices = tier_chunking(tier, n)
+    chunk, devices = plant_chunking(plant, n)
     devices = jax.local_devices() if devices is None else devices
     run = chunk_runner(fn, chunk, devices)
     chunks = [scenarios[s : s + chunk] for s in range(0, n, chunk)]

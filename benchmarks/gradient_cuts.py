@@ -166,7 +166,7 @@ def run(n: int = 1024, horizon: int = 300, repeats: int = 5, cuts: tuple[str, ..
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    from jaxmobman.apps.argtypes import positive_int
+    from jaxmobman.runtime.argtypes import positive_int
 
     parser = argparse.ArgumentParser(prog="benchmarks/gradient_cuts.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--n", type=positive_int("--n"), default=1024)

@@ -419,7 +419,7 @@ def format_record(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from jaxmobman.apps.argtypes import positive_int
+    from jaxmobman.runtime.argtypes import positive_int
     from jaxmobman.runtime.devices import configure_host_devices
 
     parser = argparse.ArgumentParser(prog="benchmarks/profile_sweep.py", description=__doc__.split("\n\n")[0])

@@ -173,7 +173,7 @@ def test_gains_files_that_overflow_repeat_or_hold_null_are_refused_by_name(tmp_p
 
 
 def test_a_header_beyond_the_longest_horizon_is_refused_before_its_rows_are_read(tmp_path, capsys):
-    from jaxmobman.apps import argtypes
+    from jaxmobman.runtime import argtypes
     from jaxmobman.sim import scenario
 
     assert argtypes.MAX_HORIZON == scenario.MAX_HORIZON

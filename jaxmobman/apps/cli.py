@@ -7,7 +7,6 @@ import atexit
 import os
 import sys
 
-from jaxmobman.apps.argtypes import MAX_HORIZON, int_in, non_negative_float, part, port, positive_int, seed
 from jaxmobman.apps.commands import (
     bench_command,
     controller_flags,
@@ -16,6 +15,7 @@ from jaxmobman.apps.commands import (
     teleop_command,
     tune_command,
 )
+from jaxmobman.runtime.argtypes import MAX_HORIZON, int_in, non_negative_float, part, port, positive_int, seed
 from jaxmobman.runtime.devices import configure_host_devices, configure_xla_for_mjx
 
 
@@ -295,12 +295,25 @@ def build_parser() -> argparse.ArgumentParser:
         "are accepted already",
     )
     controller_flags(tp)
+    from jaxmobman.studies import STUDIES
+
+    st = sub.add_parser(
+        "study",
+        help="run a study (ablation, controller comparison, sim-to-sim, tuning studies)",
+        description="Run one of the studies; `jaxmobman study NAME --help` lists its flags.",
+    )
+    st.add_argument("name", choices=sorted(STUDIES), help="the study")
+    st.add_argument("args", nargs=argparse.REMAINDER, help="its flags")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "study":  # each study sets up its own runtime and reads its own flags
+        from jaxmobman.studies import run_study
+
+        return run_study(args.name, args.args)
     if getattr(args, "tier", None) == "mjx":
         configure_xla_for_mjx()
     _configure_compile_cache(parser, args)

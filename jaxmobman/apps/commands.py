@@ -5,18 +5,18 @@ from __future__ import annotations
 import json
 import sys
 
-from jaxmobman.apps.argtypes import MAX_CHUNK_SETPOINT_BYTES, check_output_file, check_writable
+from jaxmobman.runtime.argtypes import MAX_CHUNK_SETPOINT_BYTES, check_output_file, check_writable
 
 
 def tune_command(parser, args) -> int:
-    from jaxmobman.plants import make_plant
+    from jaxmobman.plants import capabilities, make_plant
     from jaxmobman.tune.loss import LossConfig
-    from jaxmobman.tune.problem import GRADIENT_METHODS, GRADIENT_MODES, NOT_DIFFERENTIABLE, Problem, all_parameters
+    from jaxmobman.tune.problem import GRADIENT_METHODS, NOT_DIFFERENTIABLE, Problem, all_parameters
     from jaxmobman.tune.runner import TuneConfig, held_out, tune
 
     base = _load_gains(parser, args.gains)
 
-    if args.method in GRADIENT_METHODS and args.tier not in GRADIENT_MODES:
+    if args.method in GRADIENT_METHODS and capabilities(args.tier).gradient_mode is None:
         parser.error(
             f"--method {args.method} with --tier {args.tier}: the {args.tier} tier is not differentiable; "
             f"{NOT_DIFFERENTIABLE}"

@@ -34,7 +34,7 @@ from jaxmobman.controllers.paper import PaperController
 from jaxmobman.eval.metrics import scenario_metrics, summarize
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
-from jaxmobman.sim.batching import map_chunks
+from jaxmobman.sim.batching import map_chunks, plant_chunking
 from jaxmobman.sim.rollout import traced_rollout
 from jaxmobman.sim.scenario import Scenario
 
@@ -77,14 +77,13 @@ def run_tier(
     ``PaperController()``). Chunking follows the sweep: MJX at most 512 scenarios per device, the C
     MuJoCo tier on one JAX device.
     """
-    from jaxmobman.eval.sweep import tier_chunking
     from jaxmobman.plants import check_robot, make_plant
 
     robot = Robot() if robot is None else robot
     gains = Gains() if gains is None else gains
     plant = make_plant(tier, robot) if plant is None else plant
     check_robot(plant, robot)
-    chunk_size, devices = tier_chunking(tier, chunk_size)
+    chunk_size, devices = plant_chunking(plant, chunk_size)
     fn = record_function(plant, PaperController() if controller is None else controller, scenarios.dt)
     t0 = time.perf_counter()
     metrics, record = map_chunks(fn, scenarios, chunk_size, shared=(robot, gains), devices=devices)

@@ -29,23 +29,12 @@ from jaxmobman.eval.metrics import Metrics, format_summary, rollout_metrics, sum
 from jaxmobman.eval.stats import format_rate
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
-from jaxmobman.plants import HOST_CALLBACK_TIERS, MJX_MAX_PER_DEVICE, make_plant
+from jaxmobman.plants import make_plant
 from jaxmobman.runtime import folder_lock
 from jaxmobman.runtime.files import atomic_write, set_aside_earlier
 from jaxmobman.runtime.safe_files import npz_bytes, parse_npz, read_bounded, read_json, read_npz
-from jaxmobman.sim.batching import chunk_runner, iter_chunks, pad_batch, round_chunk, trim
+from jaxmobman.sim.batching import chunk_runner, iter_chunks, pad_batch, plant_chunking, round_chunk, trim
 from jaxmobman.sim.scenario import GeneratorConfig, Scenario, draw_program, key_parts, random_scenarios
-
-
-def tier_chunking(tier: str, chunk_size: int) -> tuple[int, list | None]:
-    """``(chunk size, devices)`` a tier runs with: the size rounded to the devices used, MJX capped
-    at :data:`MJX_MAX_PER_DEVICE` per device, and the C MuJoCo tier on one JAX device (its physics
-    threads use every core; callbacks from several devices would take turns on the GIL).
-    ``devices`` None means every local device."""
-    size = round_chunk(chunk_size)
-    if tier == "mjx":
-        size = min(size, MJX_MAX_PER_DEVICE * jax.local_device_count())
-    return size, (jax.local_devices()[:1] if tier == "mujoco" else None)
 
 
 @dataclass
@@ -165,9 +154,10 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     plant = make_plant(config.tier, robot)
     controller = PaperController() if controller is None else controller
     check_controller(controller)
-    size, devices = tier_chunking(config.tier, config.chunk_size)
+    size, devices = plant_chunking(plant, config.chunk_size)
     if size < round_chunk(config.chunk_size):
-        log(f"tier {config.tier}: chunks of {size} scenarios ({MJX_MAX_PER_DEVICE} per device at most)")
+        cap = plant.capabilities.max_batch_per_device
+        log(f"tier {config.tier}: chunks of {size} scenarios ({cap} per device at most)")
     manifest = {
         "config": config.to_dict(),
         "gains": gains.to_dict(),
@@ -215,7 +205,7 @@ def _run_sweep(config, out, gains, robot, scenarios, resume, progress, log, part
     horizon = scenarios.horizon if scenarios is not None else config.generator.horizon
     # The traced chunk program is kept in the program cache (not the C MuJoCo tier's: host callbacks).
     metrics_tree = jax.tree.structure(Metrics(*([0] * len(Metrics._fields))))
-    program = None if config.tier in HOST_CALLBACK_TIERS else ("sweep", (plant, controller, dt), metrics_tree)
+    program = None if plant.capabilities.host_callback else ("sweep", (plant, controller, dt), metrics_tree)
     per = size // (len(devices) if devices else jax.local_device_count())  # scenarios per device
     if scenarios is None:
         draw, one_slice = _slice_drawer(config, robot, per, devices or jax.local_devices())

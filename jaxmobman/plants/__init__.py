@@ -18,21 +18,10 @@ import jax
 
 from jaxmobman.model.robot import Robot
 from jaxmobman.plants.kinematic import KinematicPlant, PlantState, actuator_ratings, actuators_to_u, u_to_actuators
-from jaxmobman.plants.protocol import Plant, PlantOutput
+from jaxmobman.plants.protocol import Capabilities, Plant, PlantOutput
 
 #: The tier names, in the order the CLI lists them.
 TIERS = ("kinematic", "mjx", "mujoco")
-
-#: Tiers whose programs call back into Python (C MuJoCo's physics): ``jax.export`` cannot hold
-#: them, so their traced programs are not kept in the program cache.
-HOST_CALLBACK_TIERS = ("mujoco",)
-
-#: Most scenarios one MJX call takes per device (MJX on CPU stalled at 768 and more in one call).
-MJX_MAX_PER_DEVICE = 512
-
-#: Most scenario-tangent pairs one forward-mode MJX gradient takes per call: a minibatch slice
-#: times the tuned numbers (16 x 7 ran; 64 x 7 = 448 stalled, every worker idle).
-MJX_MAX_TANGENT_BATCH = 128
 
 _LAZY = {"MJXPlant": "jaxmobman.plants.mjx", "MujocoPlant": "jaxmobman.plants.mujoco"}
 
@@ -55,6 +44,15 @@ def make_plant(tier: str, robot: Robot | None = None, **settings: Any):
     raise ValueError(f"tier = {tier!r}: expected one of {TIERS}")
 
 
+def capabilities(tier: str) -> Capabilities:
+    """What the plant of a tier name (:data:`TIERS`) can do (:class:`Capabilities`), without building it."""
+    classes = {"kinematic": lambda: KinematicPlant, "mjx": lambda: __getattr__("MJXPlant")}
+    classes["mujoco"] = lambda: __getattr__("MujocoPlant")
+    if tier not in classes:
+        raise ValueError(f"tier = {tier!r}: expected one of {TIERS}")
+    return classes[tier]().capabilities
+
+
 def check_robot(plant, robot: Robot) -> None:
     """Raise ValueError when a physical ``plant`` was built for another robot than ``robot``: its
     physics would simulate one robot while the controller drives another."""
@@ -72,9 +70,8 @@ def check_robot(plant, robot: Robot) -> None:
 
 
 __all__ = [
-    "MJX_MAX_PER_DEVICE",
-    "MJX_MAX_TANGENT_BATCH",
     "TIERS",
+    "Capabilities",
     "KinematicPlant",
     "MJXPlant",
     "MujocoPlant",
@@ -83,6 +80,7 @@ __all__ = [
     "PlantState",
     "actuator_ratings",
     "actuators_to_u",
+    "capabilities",
     "check_robot",
     "make_plant",
     "u_to_actuators",

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jaxmobman.core import trig
 from jaxmobman.core.numerics import unstack
 from jaxmobman.model.robot import Robot
-from jaxmobman.plants.protocol import PlantOutput
+from jaxmobman.plants.protocol import Capabilities, PlantOutput
 
 
 class PlantState(NamedTuple):
@@ -102,6 +102,8 @@ class KinematicPlant:
     accel_headroom: float = 2.0
     drive_headroom: float = 1.5
     name: str = "kinematic"
+    #: Differentiable in reverse mode; wide chunks on CPU.
+    capabilities: ClassVar[Capabilities] = Capabilities(gradient_mode="reverse", wide_cpu_chunks=True)
 
     def __post_init__(self):
         if not (isinstance(self.substeps, int) and self.substeps >= 1):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from functools import cached_property
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +12,7 @@ import jax.numpy as jnp
 from jaxmobman.model.robot import Robot
 from jaxmobman.plants.kinematic import u_to_actuators
 from jaxmobman.plants.physical import PhysicalPlantBase, PhysicsState, import_mjx
-from jaxmobman.plants.protocol import PlantOutput
+from jaxmobman.plants.protocol import Capabilities, PlantOutput
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,6 +25,12 @@ class MJXPlant(PhysicalPlantBase):
     """
 
     name: str = "mjx"
+    #: Forward-mode gradients only (its constraint solver is a ``while_loop`` with a tolerance); MJX
+    #: on CPU stalled at 768 and more scenarios in one call, and forward-mode gradients at 64 x 7 =
+    #: 448 scenario-tangent pairs (16 x 7 ran).
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        gradient_mode="forward", max_batch_per_device=512, max_tangent_batch=128
+    )
 
     def __post_init__(self):
         super().__post_init__()

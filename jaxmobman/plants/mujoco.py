@@ -15,7 +15,7 @@ import numpy as np
 from jaxmobman.model.robot import Robot
 from jaxmobman.plants.kinematic import u_to_actuators
 from jaxmobman.plants.physical import PhysicalPlantBase, PhysicsState
-from jaxmobman.plants.protocol import PlantOutput
+from jaxmobman.plants.protocol import Capabilities, PlantOutput
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +31,8 @@ class MujocoPlant(PhysicalPlantBase):
 
     threads: int | None = None
     name: str = "mujoco"
+    #: C MuJoCo's physics, called back from JAX: not differentiable, one JAX device, not exportable.
+    capabilities: ClassVar[Capabilities] = Capabilities(gradient_mode=None, host_callback=True)
     _force_sensors: ClassVar[bool] = True
 
     def __post_init__(self):

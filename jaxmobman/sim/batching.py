@@ -28,20 +28,34 @@ CPU_SWEEP_CHUNK = 1024
 ACCELERATOR_CHUNK_PER_DEVICE = 8192
 
 
-def default_chunk_size(n: int | None = None, tier: str = "kinematic") -> int:
-    """The chunk size a sweep of ``n`` scenarios on ``tier`` uses when none is given: on CPU,
-    :data:`CPU_SWEEP_CHUNK` for the kinematic tier and :data:`DEFAULT_CHUNK` for the dynamics
-    tiers (MJX was no faster in wider chunks); on an accelerator
-    :data:`ACCELERATOR_CHUNK_PER_DEVICE` per device. Never more than the ``n`` scenarios of the
-    sweep (rounded up to the devices), which would only be padding."""
+def default_chunk_size(n: int | None = None, tier: str = "kinematic", plant=None) -> int:
+    """The chunk size a sweep of ``n`` scenarios on ``plant`` (default: the plant of ``tier``) uses
+    when none is given: on CPU, :data:`CPU_SWEEP_CHUNK` for a plant with ``wide_cpu_chunks`` (the
+    kinematic one) and :data:`DEFAULT_CHUNK` for the others (MJX was no faster in wider chunks); on
+    an accelerator :data:`ACCELERATOR_CHUNK_PER_DEVICE` per device. Never more than the ``n``
+    scenarios of the sweep (rounded up to the devices), which would only be padding."""
+    from jaxmobman.plants import capabilities
+
+    caps = plant.capabilities if plant is not None else capabilities(tier)
     backend = jax.default_backend()
-    if backend == "cpu" and tier == "kinematic":
+    if backend == "cpu" and caps.wide_cpu_chunks:
         size = CPU_SWEEP_CHUNK
     elif backend in DEFAULT_CHUNK:
         size = DEFAULT_CHUNK[backend]
     else:
         size = ACCELERATOR_CHUNK_PER_DEVICE * jax.local_device_count()
     return size if n is None else min(size, round_chunk(n))
+
+
+def plant_chunking(plant, chunk_size: int) -> tuple[int, list | None]:
+    """``(chunk size, devices)`` a plant runs with (its :class:`~jaxmobman.plants.Capabilities`): the
+    size rounded to the devices used and capped at ``max_batch_per_device`` per device, and a plant
+    with host callbacks on one JAX device. ``devices`` None means every local device."""
+    caps = plant.capabilities
+    size = round_chunk(chunk_size)
+    if caps.max_batch_per_device is not None:
+        size = min(size, caps.max_batch_per_device * jax.local_device_count())
+    return size, (jax.local_devices()[:1] if caps.host_callback else None)
 
 
 def iter_chunks(n: int, chunk_size: int) -> Iterator[tuple[int, int]]:

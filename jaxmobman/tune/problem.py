@@ -17,11 +17,10 @@ from jaxmobman.controllers import constraint_names
 from jaxmobman.controllers.paper import PaperController
 from jaxmobman.core.fences import cotangent_fences
 from jaxmobman.eval.metrics import Metrics, scenario_metrics, summarize
-from jaxmobman.eval.sweep import tier_chunking
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
-from jaxmobman.plants import HOST_CALLBACK_TIERS, KinematicPlant
-from jaxmobman.sim.batching import compile_on_devices, map_chunks
+from jaxmobman.plants import KinematicPlant
+from jaxmobman.sim.batching import compile_on_devices, map_chunks, plant_chunking
 from jaxmobman.sim.rollout import traced_rollout
 from jaxmobman.sim.scenario import GeneratorConfig, Scenario, random_scenarios
 from jaxmobman.tune.loss import LossConfig, scenario_loss
@@ -29,8 +28,6 @@ from jaxmobman.tune.params import GAIN_FIELDS, flatten_theta, gains_to_theta, th
 
 #: The methods that differentiate the rollout (the others only evaluate the loss).
 GRADIENT_METHODS = ("grad",)
-#: How each tier's rollouts are differentiated (a tier missing here is not differentiable).
-GRADIENT_MODES = {"kinematic": "reverse", "mjx": "forward"}
 #: Radius (on theta) of the Gaussian smoothing of ``method="smoothed"``.
 SMOOTHING = 0.1
 
@@ -97,12 +94,12 @@ class Problem:
     @property
     def gradient_mode(self) -> str | None:
         """``"reverse"`` or ``"forward"``: how :func:`loss_and_grad` differentiates this tier's
-        rollouts; None where they cannot be differentiated (C MuJoCo)."""
-        return GRADIENT_MODES.get(self.tier)
+        rollouts; None where they cannot be differentiated (C MuJoCo): the plant's capability."""
+        return self.plant.capabilities.gradient_mode
 
     def chunking(self, chunk_size: int = 256) -> tuple[int, list | None]:
-        """``(chunk size, devices)`` of this tier's evaluations (:func:`~jaxmobman.eval.sweep.tier_chunking`)."""
-        return tier_chunking(self.tier, chunk_size)
+        """``(chunk size, devices)`` of this plant's evaluations (:func:`~jaxmobman.sim.batching.plant_chunking`)."""
+        return plant_chunking(self.plant, chunk_size)
 
     @property
     def exact_controller(self):
@@ -249,7 +246,7 @@ def _kept(name: str, fn: Callable, problem: Problem, args: tuple, out_tree) -> C
     tracing it again (seconds for the gradient of the default problem); the C MuJoCo tier's
     programs (host callbacks) are traced as before."""
     bound = _bound(fn, problem)
-    if problem.tier in HOST_CALLBACK_TIERS:
+    if problem.plant.capabilities.host_callback:
         return bound
     from jaxmobman.runtime import program_cache
 
@@ -434,7 +431,7 @@ def evaluate_with_metrics(problem: Problem, robot: Robot, gains: Gains, scenario
     fn = validation_fn(problem, scenarios.dt)
     # The traced program is kept in the program cache (not the C MuJoCo tier's: host callbacks).
     tree = jax.tree.structure((Metrics(*([0] * len(Metrics._fields))), 0))
-    program = None if problem.tier in HOST_CALLBACK_TIERS else ("validation", (problem, scenarios.dt), tree)
+    program = None if problem.plant.capabilities.host_callback else ("validation", (problem, scenarios.dt), tree)
     metrics, losses = map_chunks(fn, scenarios, size, shared=(robot, gains), devices=devices, program=program)
     summary = summarize(metrics, constraint_names(problem.exact_controller))
     summary["loss"] = float(np.mean(losses))

@@ -16,7 +16,6 @@ import numpy as np
 from jaxmobman.controllers import controller_record
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
-from jaxmobman.plants import MJX_MAX_TANGENT_BATCH
 from jaxmobman.runtime.files import set_aside_earlier, write_json
 from jaxmobman.sim.scenario import GeneratorConfig, Scenario, random_scenarios
 from jaxmobman.tune import checkpoint as tuning_checkpoint
@@ -204,15 +203,16 @@ def tune(
     if train is None or val is None:
         train, val = scenario_sets(config, robot)
     theta = gains_to_theta(base, config.parameters)
-    if config.method in GRADIENT_METHODS and problem.tier == "mjx":
+    most = problem.plant.capabilities.max_tangent_batch
+    if config.method in GRADIENT_METHODS and problem.gradient_mode == "forward" and most is not None:
         numbers = tuned_numbers(config.parameters)
         per_call = config.batch_size // config.splits * numbers
-        if per_call > MJX_MAX_TANGENT_BATCH:
-            fits = max(1, MJX_MAX_TANGENT_BATCH // numbers) * config.splits
+        if per_call > most:
+            fits = max(1, most // numbers) * config.splits
             raise ValueError(
-                f"--batch-size {config.batch_size} with {numbers} tuned numbers on the mjx tier: each forward-mode "
-                f"gradient call would take {per_call} scenario-tangent pairs, above the {MJX_MAX_TANGENT_BATCH} MJX "
-                f"on CPU is run with (it stalled at 448); use --batch-size {fits} or fewer --parameters"
+                f"--batch-size {config.batch_size} with {numbers} tuned numbers on the {problem.tier} tier: each "
+                f"forward-mode gradient call would take {per_call} scenario-tangent pairs, above the {most} it is "
+                f"run with (its capabilities' max_tangent_batch); use --batch-size {fits} or fewer --parameters"
             )
     rng = np.random.default_rng(config.seed)
     history: dict[str, Any] = {
