@@ -183,3 +183,24 @@ def test_the_tuning_gradient_program_is_kept_and_gives_the_traced_bits(tmp_path,
     for a, b, c in zip(jax.tree.leaves(traced), jax.tree.leaves(kept), jax.tree.leaves(loaded)):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
+
+
+def test_one_call_clears_every_program_the_process_holds():
+    import jax
+
+    import jaxmobman as jm
+    from jaxmobman.eval.sweep import sweep_function
+    from jaxmobman.runtime import programs
+    from jaxmobman.sim.batching import map_chunks
+    from jaxmobman.tune import problem  # noqa: F401  (registers its programs)
+
+    robot, gains = jm.Robot(), jm.Gains()
+    scenarios = jm.random_scenarios(jax.random.key(0), 4, jm.GeneratorConfig(horizon=20))
+    fn = sweep_function(jm.KinematicPlant(), jm.PaperController(), scenarios.dt)
+    map_chunks(fn, scenarios, 4, shared=(robot, gains))
+    held = programs.sizes()
+    expected = ("jaxmobman.eval.sweep.sweep_function", "jaxmobman.sim.batching.compile_for")
+    assert all(held[name] > 0 for name in expected), held
+    assert {"jaxmobman.tune.problem.validation_fn", "jaxmobman.sim.scenario.draw_program"} <= held.keys()
+    programs.clear()
+    assert set(programs.sizes().values()) == {0}

@@ -21,7 +21,6 @@ tier:
 
 from __future__ import annotations
 
-import functools
 import itertools
 import time
 from typing import NamedTuple
@@ -34,6 +33,7 @@ from jaxmobman.controllers.paper import PaperController
 from jaxmobman.eval.metrics import scenario_metrics, summarize
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
+from jaxmobman.runtime import programs
 from jaxmobman.sim.batching import map_chunks, plant_chunking
 from jaxmobman.sim.rollout import traced_rollout
 from jaxmobman.sim.scenario import Scenario
@@ -49,7 +49,7 @@ class Record(NamedTuple):
     active: np.ndarray  # (T,) active constraint
 
 
-@functools.lru_cache(maxsize=8)
+@programs.kept(maxsize=8)
 def record_function(plant, controller, dt: float):
     """``(scenario, robot, gains) -> (Metrics, Record)``, one function object per plant (compiles once)."""
 

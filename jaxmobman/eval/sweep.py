@@ -11,7 +11,6 @@ a scenario file), so the results do not depend on the chunk size or the device c
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import shutil
@@ -30,7 +29,7 @@ from jaxmobman.eval.stats import format_rate
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
 from jaxmobman.plants import make_plant
-from jaxmobman.runtime import folder_lock
+from jaxmobman.runtime import folder_lock, programs
 from jaxmobman.runtime.files import atomic_write, set_aside_earlier
 from jaxmobman.runtime.safe_files import npz_bytes, parse_npz, read_bounded, read_json, read_npz
 from jaxmobman.sim.batching import chunk_runner, iter_chunks, pad_batch, plant_chunking, round_chunk, trim
@@ -82,7 +81,7 @@ def file_digest(path: str | Path) -> str:
     return h.hexdigest()[:16]
 
 
-@functools.lru_cache(maxsize=16)
+@programs.kept(maxsize=16)
 def sweep_function(plant, controller, dt: float) -> Callable[[Scenario, Robot, Gains], Metrics]:
     """``(scenario, robot, gains) -> Metrics``, one function object per (plant, controller, dt), so
     every sweep with them reuses one compiled program whatever the robot and gains."""

@@ -31,6 +31,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxmobman.runtime import programs
 from jaxmobman.runtime.files import atomic_write
 
 #: Subfolder of the compilation cache's folder.
@@ -143,6 +144,7 @@ def load_or_export(name: str, static: tuple, fn: Callable, args: tuple, out_tree
 #: The programs this process has loaded or exported, by their entry's path: a program called again
 #: (every validation of a tuning run, say) is the same jitted function, compiled once per device.
 _LOADED: dict[Path, Callable] = {}
+programs.register("jaxmobman.runtime.program_cache.load_or_export", _LOADED.clear, lambda: len(_LOADED))
 
 
 def _load_or_export(path: Path, fn: Callable, args: tuple, out_tree) -> Callable:

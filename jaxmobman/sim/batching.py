@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -12,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmobman.runtime import programs
 from jaxmobman.sim.scenario import Scenario
 
 #: Scenarios per chunk when none is given, by JAX backend: on CPU a chunk a few hundred scenarios
@@ -158,6 +158,7 @@ def chunk_runner(
 _COMPILED: dict = {}
 _COMPILED_KEPT = 64
 _COMPILED_LOCK = threading.Lock()
+programs.register("jaxmobman.sim.batching.compile_for", _COMPILED.clear, lambda: len(_COMPILED))
 
 
 def compile_for(fn: Callable, example: tuple, device) -> Any:
@@ -188,7 +189,7 @@ def compile_on_devices(fn: Callable, example: tuple, devices: list) -> list[Futu
     return futures
 
 
-@functools.lru_cache(maxsize=32)
+@programs.kept(maxsize=32)
 def vmap_chunk(fn: Callable, n_shared: int = 0) -> Callable:
     """``jit(vmap(fn))`` over the first argument, one per function object, so repeated calls
     reuse the compiled program."""

@@ -16,7 +16,6 @@ batch it is drawn in (each scenario's key is ``jax.random.fold_in(key, index)``)
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 from jaxmobman.core.checks import float_dtype
 from jaxmobman.core.pytree import pytree_dataclass, static_field
 from jaxmobman.model.robot import Robot
+from jaxmobman.runtime import programs
 from jaxmobman.runtime.files import atomic_write
 
 
@@ -254,7 +254,7 @@ def key_parts(key: jax.Array) -> tuple[jax.Array, str]:
     return key, str(jax.random.key_impl(jax.random.wrap_key_data(key)))
 
 
-@functools.lru_cache(maxsize=32)
+@programs.kept(maxsize=32)
 def draw_program(config: GeneratorConfig, n: int, impl: str) -> Callable:
     """The jitted program ``(key_data, start, robot) -> Scenario`` of scenarios ``start .. start +
     n - 1`` of a stream (``key_data``: the raw data of the stream's key, of PRNG implementation

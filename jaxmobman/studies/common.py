@@ -7,11 +7,11 @@ import math
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
+from jaxmobman.runtime import programs
 from jaxmobman.runtime.files import write_json
 from jaxmobman.runtime.safe_files import read_json
 from jaxmobman.sim.scenario import GeneratorConfig
@@ -128,14 +128,11 @@ HARD = GeneratorConfig(horizon=1000, layout="corridor", aggressiveness=1.0)
 
 
 def release_programs() -> None:
-    """Drop every compiled program held in memory (JAX's caches and the validation programs).
+    """Drop every compiled program held in memory (:func:`jaxmobman.runtime.programs.clear`).
 
     A study compiles new programs for every controller and loss; kept, their machine code
     exhausted this machine's memory maps (LLVM's "Unable to allocate section memory") after a
     dozen tuning runs in one process. The persistent compilation cache makes the recompilations
     that follow cheap.
     """
-    from jaxmobman.tune.problem import validation_fn
-
-    validation_fn.cache_clear()
-    jax.clear_caches()
+    programs.clear()

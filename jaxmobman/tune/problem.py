@@ -20,6 +20,7 @@ from jaxmobman.eval.metrics import Metrics, scenario_metrics, summarize
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
 from jaxmobman.plants import KinematicPlant
+from jaxmobman.runtime import programs
 from jaxmobman.sim.batching import compile_on_devices, map_chunks, plant_chunking
 from jaxmobman.sim.rollout import traced_rollout
 from jaxmobman.sim.scenario import GeneratorConfig, Scenario, random_scenarios
@@ -234,7 +235,7 @@ def _split(tree: Any, parts: int) -> list:
     return [jax.tree.map(lambda x, i=i: x[i * step : (i + 1) * step], tree) for i in range(parts)]
 
 
-@functools.lru_cache(maxsize=32)
+@programs.kept(maxsize=32)
 def _bound(fn: Callable, problem: Problem) -> Callable:
     """``fn(problem, ...)`` with ``problem`` bound, jitted (one function object per pair)."""
     return jax.jit(functools.partial(fn, problem))
@@ -408,7 +409,7 @@ def corrected_loss_and_grad(
     return jnp.asarray(np.mean(losses.astype(np.float64)), losses.dtype), unflatten_theta(total, theta, names)
 
 
-@functools.lru_cache(maxsize=16)
+@programs.kept(maxsize=16)
 def validation_fn(problem: Problem, dt: float) -> Callable:
     """``(scenario, robot, gains) -> (Metrics, loss)`` with the exact controller; one per problem."""
     exact = problem.exact_controller

@@ -10,7 +10,6 @@ deterministic given the recorded set-points (``tests/test_teleop.py`` checks the
 from __future__ import annotations
 
 import collections
-import functools
 import time
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from jaxmobman.controllers.paper import PaperController
 from jaxmobman.core.checks import float_dtype
 from jaxmobman.model.gains import Gains
 from jaxmobman.model.robot import Robot
+from jaxmobman.runtime import programs
 from jaxmobman.sim.rollout import closed_loop_step, init_carry
 from jaxmobman.sim.scenario import Scenario, paper_scenario, save_scenarios
 
@@ -39,7 +39,7 @@ _Q, _XI, _XI_REF, _XI_DOT_F, _U = slice(0, 7), slice(7, 9), slice(9, 11), slice(
 _ALPHA, _BETA, _ACTIVE, _POTENTIAL, _CLEARANCE = 17, 18, 19, 20, 21
 
 
-@functools.lru_cache(maxsize=8)
+@programs.kept(maxsize=8)
 def _step_function(plant, controller, dt: float):
     """``jit((carry, xi_dot_cmd, obstacles, mask, robot, gains) -> (carry, flat row))``, shared by sessions."""
 
@@ -60,7 +60,7 @@ def _step_function(plant, controller, dt: float):
     return jax.jit(step)
 
 
-@functools.lru_cache(maxsize=8)
+@programs.kept(maxsize=8)
 def _init_function(plant, controller, n_obstacles: int):
     return jax.jit(lambda robot, gains, q0: init_carry(plant, controller, robot, gains, q0, n_obstacles))
 
