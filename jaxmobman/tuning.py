@@ -4,8 +4,8 @@
 :mod:`jaxmobman.studies.tuning_methods`. Kept for one release; import from the new homes."""
 
 from jaxmobman.studies.tuning_methods import compare_methods, format_comparison
+from jaxmobman.tune.config import TUNING_METHODS as METHODS
 from jaxmobman.tune.loss import LossConfig, scenario_loss
-from jaxmobman.tune.methods import METHODS
 from jaxmobman.tune.params import DEFAULT_PARAMETERS, OPTIONAL_PARAMETERS, gains_to_theta, theta_to_gains
 from jaxmobman.tune.problem import Problem, all_parameters, batch_loss, evaluate, loss_and_grad
 from jaxmobman.tune.runner import TuneConfig, held_out, scenario_sets, tune

@@ -249,3 +249,43 @@ def test_sweep_in_parts_equals_the_whole_sweep(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*args, "--part", "2/2", "--out", str(tmp_path / "bad")])
     assert "expected 0 <= I < P" in capsys.readouterr().err
+
+
+def test_the_command_line_defaults_are_the_library_settings(capsys):
+    from jaxmobman.apps.cli import build_parser
+    from jaxmobman.eval.sweep import DEFAULT_N
+    from jaxmobman.tune.config import N_TEST, TuneConfig
+    from jaxmobman.tune.loss import LossConfig
+
+    parser = build_parser()
+    sweep, tune = parser.parse_args(["sweep", "--out", "x"]), parser.parse_args(["tune", "--out", "x"])
+    gen, config = jm.GeneratorConfig(), TuneConfig()
+    assert (sweep.horizon, sweep.obstacles, sweep.layout) == (gen.horizon, gen.n_obstacles, gen.layout)
+    assert (sweep.aggressiveness, sweep.obstacle_fill, sweep.extent) == (
+        gen.aggressiveness,
+        gen.obstacle_fill,
+        gen.extent,
+    )
+    assert sweep.n is None  # DEFAULT_N random scenarios, or every scenario of a file
+    with pytest.raises(SystemExit):
+        parser.parse_args(["sweep", "--help"])
+    assert f"(default {DEFAULT_N}, or every scenario of --scenarios)" in " ".join(capsys.readouterr().out.split())
+    for name in (
+        "method",
+        "iterations",
+        "batch_size",
+        "n_train",
+        "n_val",
+        "horizon",
+        "seed",
+        "learning_rate",
+        "popsize",
+        "sigma0",
+        "validate_every",
+        "patience",
+        "clip_scenarios",
+        "switch_correction",
+    ):
+        assert getattr(tune, name) == getattr(config, name), name
+    assert tune.parameters == ",".join(config.parameters) and tune.n_test == N_TEST
+    assert tune.w_saturation == LossConfig().w_saturation

@@ -36,7 +36,16 @@ def _configure_compile_cache(parser, args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The parser; every default a flag shares with a library setting is read from it (the
+    generator's from :class:`~jaxmobman.sim.scenario.GeneratorConfig`, the tuning's from
+    :class:`~jaxmobman.tune.config.TuneConfig` and :class:`~jaxmobman.tune.loss.LossConfig`)."""
+    from jaxmobman.eval.sweep import DEFAULT_N
     from jaxmobman.plants import TIERS
+    from jaxmobman.sim.scenario import GeneratorConfig
+    from jaxmobman.tune.config import N_TEST, TUNING_METHODS, TuneConfig
+    from jaxmobman.tune.loss import LossConfig
+
+    gen, tune, loss = GeneratorConfig(), TuneConfig(), LossConfig()
 
     parser = argparse.ArgumentParser(
         prog="jaxmobman",
@@ -65,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--n",
         type=positive_int("--n"),
         default=None,
-        help="number of scenarios (default 4096, or every scenario of --scenarios)",
+        help=f"number of scenarios (default {DEFAULT_N}, or every scenario of --scenarios)",
     )
     sw.add_argument("--seed", type=seed(), default=0, help="random seed of the scenario stream (default 0)")
     sw.add_argument("--out", required=True, help="output folder")
@@ -80,8 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--horizon",
         type=positive_int("--horizon", MAX_HORIZON),
-        default=2000,
-        help="control steps per random scenario (default 2000 = 20 s at 100 Hz)",
+        default=gen.horizon,
+        help=f"control steps per random scenario (default {gen.horizon} = {gen.horizon * gen.dt:g} s at "
+        f"{1 / gen.dt:g} Hz)",
     )
     sw.add_argument(
         "--chunk-size",
@@ -91,23 +101,34 @@ def build_parser() -> argparse.ArgumentParser:
         "a sweep keeps no trajectories; 256 on the dynamics tiers; 8192 per device on a GPU; never more than --n)",
     )
     sw.add_argument(
-        "--obstacles", type=int_in("--obstacles", 0, 1024), default=12, help="obstacle slots per random field (12)"
+        "--obstacles",
+        type=int_in("--obstacles", 0, 1024),
+        default=gen.n_obstacles,
+        help=f"obstacle slots per random field ({gen.n_obstacles})",
     )
     sw.add_argument(
         "--layout",
-        default="uniform",
+        default=gen.layout,
         choices=["uniform", "clusters", "corridor"],
-        help="random obstacle layout (default uniform)",
+        help=f"random obstacle layout (default {gen.layout})",
     )
-    sw.add_argument("--aggressiveness", type=float, default=0.5, help="operator aggressiveness in [0, 1]")
+    sw.add_argument(
+        "--aggressiveness",
+        type=float,
+        default=gen.aggressiveness,
+        help=f"operator aggressiveness in [0, 1] (default {gen.aggressiveness})",
+    )
     sw.add_argument(
         "--obstacle-fill",
         type=float,
-        default=0.8,
-        help="probability in [0, 1] that an obstacle slot holds an obstacle (default 0.8)",
+        default=gen.obstacle_fill,
+        help=f"probability in [0, 1] that an obstacle slot holds an obstacle (default {gen.obstacle_fill})",
     )
     sw.add_argument(
-        "--extent", type=float, default=4.0, help="outer radius [m] of a random field around the start (default 4)"
+        "--extent",
+        type=float,
+        default=gen.extent,
+        help=f"outer radius [m] of a random field around the start (default {gen.extent:g})",
     )
     sw.add_argument("--save-scenarios", default=None, help="also write the scenarios run to this .npz file")
     sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
@@ -154,40 +175,67 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--out", required=True, help="output folder")
     tn.add_argument(
         "--method",
-        default="grad",
-        choices=["grad", "smoothed", "cmaes", "random"],
-        help="optimiser (default grad; smoothed: Adam on a randomised-smoothing gradient of the exact loss)",
+        default=tune.method,
+        choices=TUNING_METHODS,
+        help=f"optimiser (default {tune.method}; smoothed: Adam on a randomised-smoothing gradient of the exact loss)",
     )
-    tn.add_argument("--iterations", type=positive_int("--iterations"), default=200, help="steps (default 200)")
-    tn.add_argument("--n-train", type=positive_int("--n-train"), default=512, help="training scenarios (512)")
-    tn.add_argument("--n-val", type=positive_int("--n-val"), default=256, help="validation scenarios (256)")
-    tn.add_argument("--n-test", type=positive_int("--n-test"), default=2048, help="held-out scenarios (2048)")
-    tn.add_argument("--batch-size", type=positive_int("--batch-size"), default=32, help="minibatch (default 32)")
+    for flag, help_text in (
+        ("--iterations", "steps"),
+        ("--n-train", "training scenarios"),
+        ("--n-val", "validation scenarios"),
+        ("--batch-size", "minibatch"),
+        ("--popsize", "candidates per generation"),
+    ):
+        default = getattr(tune, flag[2:].replace("-", "_"))
+        tn.add_argument(flag, type=positive_int(flag), default=default, help=f"{help_text} (default {default})")
+    tn.add_argument("--n-test", type=positive_int("--n-test"), default=N_TEST, help=f"held-out scenarios ({N_TEST})")
     tn.add_argument(
-        "--horizon", type=positive_int("--horizon", MAX_HORIZON), default=2000, help="steps per scenario (2000)"
+        "--horizon",
+        type=positive_int("--horizon", MAX_HORIZON),
+        default=tune.horizon,
+        help=f"steps per scenario ({tune.horizon})",
     )
-    tn.add_argument("--seed", type=seed(), default=0, help="seed of the scenario sets and the optimiser (default 0)")
+    tn.add_argument(
+        "--seed", type=seed(), default=tune.seed, help=f"seed of the scenario sets and the optimiser ({tune.seed})"
+    )
+    parameters = ",".join(tune.parameters)
     tn.add_argument(
         "--parameters",
-        default="W,K,alpha_max",
+        default=parameters,
         help="comma-separated fields of Gains to tune, or 'all': every continuous gain the controller reads "
-        "(default W,K,alpha_max)",
+        f"(default {parameters})",
     )
-    tn.add_argument("--learning-rate", type=float, default=0.05, help="peak Adam step on log-gains (grad)")
-    tn.add_argument("--popsize", type=positive_int("--popsize"), default=8, help="candidates per generation")
     tn.add_argument(
-        "--sigma0", type=float, default=0.3, help="initial CMA-ES step / random-search spread on the log-gains (0.3)"
+        "--learning-rate",
+        type=float,
+        default=tune.learning_rate,
+        help=f"peak Adam step on log-gains (grad; default {tune.learning_rate})",
+    )
+    tn.add_argument(
+        "--sigma0",
+        type=float,
+        default=tune.sigma0,
+        help=f"initial CMA-ES step / random-search spread on the log-gains ({tune.sigma0})",
     )
     tn.add_argument(
         "--w-saturation",
         type=non_negative_float("--w-saturation"),
-        default=0.0,
-        help="weight of the torque-saturated fraction of steps in the loss (default 0; 20 with --tier mujoco keeps "
+        default=loss.w_saturation,
+        help=f"weight of the torque-saturated fraction of steps in the loss (default {loss.w_saturation:g}; 20 "
+        "with --tier mujoco keeps "
         "CMA-ES from gains that run away there: the documentation's tuning studies)",
     )
-    tn.add_argument("--validate-every", type=positive_int("--validate-every"), default=10, help="default 10")
     tn.add_argument(
-        "--patience", type=int, default=0, help="validations without improvement before stopping (0: never)"
+        "--validate-every",
+        type=positive_int("--validate-every"),
+        default=tune.validate_every,
+        help=f"steps between validations (default {tune.validate_every})",
+    )
+    tn.add_argument(
+        "--patience",
+        type=int,
+        default=tune.patience,
+        help=f"validations without improvement before stopping ({tune.patience}: never)",
     )
     tn.add_argument(
         "--backtrack",
@@ -197,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument(
         "--clip-scenarios",
         type=float,
-        default=0.0,
+        default=tune.clip_scenarios,
         metavar="Q",
         help="grad: clip each scenario's gradient at the Q-quantile of the minibatch's gradient norms before "
         "averaging (0, the default: the gradient of the mean loss)",
@@ -205,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument(
         "--switch-correction",
         type=float,
-        default=0.0,
+        default=tune.switch_correction,
         metavar="Q",
         help="grad: add a randomised-smoothing estimate of what the gradient misses at the arbitration's "
         "switches, each scenario's missed slope clipped at the Q-quantile of the minibatch's (1: unclipped); two "

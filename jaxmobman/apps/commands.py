@@ -178,7 +178,9 @@ def sweep_command(parser, args) -> int:
 
         digest = file_digest(args.scenarios)
     else:
-        n = args.n or 4096
+        from jaxmobman.eval.sweep import DEFAULT_N
+
+        n = args.n or DEFAULT_N
     out = check_writable(parser, args.out)
     if args.save_scenarios:
         check_output_file(parser, "--save-scenarios", args.save_scenarios, "scenarios.npz")

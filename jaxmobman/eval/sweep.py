@@ -67,6 +67,8 @@ class SweepConfig:
 
 #: The lock a whole sweep holds on its ``--out`` (parts hold ``.sweep-part-I-of-P.lock``).
 LOCK_NAME = ".sweep.lock"
+#: Scenarios of a random sweep when none is given (``jaxmobman sweep`` without ``--n``).
+DEFAULT_N = 4096
 
 
 def _digest(obj) -> str:

@@ -16,8 +16,6 @@ from jaxmobman.tune import checkpoint as tuning_checkpoint
 from jaxmobman.tune.params import flatten_theta, tuned_numbers, unflatten_theta
 from jaxmobman.tune.problem import SMOOTHING, corrected_loss_and_grad, split_loss_and_grad, split_population_loss
 
-METHODS = ("grad", "smoothed", "cmaes", "random")
-
 
 def cma_popsize(parameters: tuple[str, ...]) -> int:
     """CMA-ES's own default population, ``4 + 3 ln n``, for the ``n`` numbers of ``parameters``."""
