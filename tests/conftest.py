@@ -30,3 +30,14 @@ def rng():
 def x64():
     with jax.enable_x64(True):
         yield
+
+
+#: The per-case timeout of the slow group (the default, 300 s, is in pyproject.toml): a slow case
+#: runs a study end to end or compiles MJX's forward-mode gradients, minutes on two loaded cores.
+SLOW_TIMEOUT_S = 1200
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("slow") and not item.get_closest_marker("timeout"):
+            item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))
