@@ -1,12 +1,5 @@
-"""Sim-to-sim report: the same scenarios and gains on the kinematic tier and the dynamics tiers.
-
-    python experiments/sim_to_sim.py --out runs/sim_to_sim [--n 256] [--tiers kinematic,mujoco,mjx]
-
-A thin wrapper of :func:`jaxmobman.eval.sim_to_sim.compare_tiers`: draws ``--n`` random scenarios of
-``--horizon`` steps from ``--seed`` (the sweep's generator), runs them on every tier with the same
-gains, and writes ``report.json`` (rates side by side, end-effector deviation, lag, slip, timings)
-and ``dynamics_gap.png``.
-"""
+"""``python experiments/sim_to_sim.py``: the study ``jaxmobman study sim_to_sim``
+(:func:`jaxmobman.studies.sim_to_sim.main`); ``--help`` says what it does and lists its flags."""
 
 import sys
 
