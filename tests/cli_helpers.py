@@ -14,8 +14,10 @@ def start(args: list[str], env: dict | None = None) -> subprocess.Popen:
     return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def finish(proc: subprocess.Popen, timeout: float = 300) -> tuple[int, str]:
-    """Wait for a command of :func:`start`: ``(exit status, output)``; killed past ``timeout``."""
+def finish(proc: subprocess.Popen, timeout: float = 1100) -> tuple[int, str]:
+    """Wait for a command of :func:`start`: ``(exit status, output)``; killed past ``timeout`` (just
+    under the slow group's case timeout: a sweep of a few scenarios took over 300 s on two cores
+    shared with three other suites, and was killed while compiling)."""
     try:
         out, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
