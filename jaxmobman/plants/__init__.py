@@ -32,25 +32,27 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'jaxmobman.plants' has no attribute {name!r}")
 
 
+#: The class of each tier's plant, by name (the physical ones imported on first use).
+_TIER_CLASSES = {"kinematic": "KinematicPlant", "mjx": "MJXPlant", "mujoco": "MujocoPlant"}
+
+
+def _plant_class(tier: str) -> type:
+    if tier not in _TIER_CLASSES:
+        raise ValueError(f"tier = {tier!r}: expected one of {TIERS}")
+    name = _TIER_CLASSES[tier]
+    return KinematicPlant if name == "KinematicPlant" else __getattr__(name)
+
+
 def make_plant(tier: str, robot: Robot | None = None, **settings: Any):
     """The plant of a tier name (:data:`TIERS`); the physical ones model ``robot`` (default
     ``Robot()``), with ``settings`` their fields (``timestep``, ``wheel``, ...)."""
-    if tier == "kinematic":
-        return KinematicPlant(**settings)
-    if tier == "mjx":
-        return __getattr__("MJXPlant")(robot=robot, **settings)
-    if tier == "mujoco":
-        return __getattr__("MujocoPlant")(robot=robot, **settings)
-    raise ValueError(f"tier = {tier!r}: expected one of {TIERS}")
+    cls = _plant_class(tier)
+    return cls(**settings) if cls is KinematicPlant else cls(robot=robot, **settings)
 
 
 def capabilities(tier: str) -> Capabilities:
     """What the plant of a tier name (:data:`TIERS`) can do (:class:`Capabilities`), without building it."""
-    classes = {"kinematic": lambda: KinematicPlant, "mjx": lambda: __getattr__("MJXPlant")}
-    classes["mujoco"] = lambda: __getattr__("MujocoPlant")
-    if tier not in classes:
-        raise ValueError(f"tier = {tier!r}: expected one of {TIERS}")
-    return classes[tier]().capabilities
+    return _plant_class(tier).capabilities
 
 
 def check_robot(plant, robot: Robot) -> None:
