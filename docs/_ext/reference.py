@@ -37,7 +37,7 @@ def modules(package: str) -> list[str]:
         if any(part.startswith("_") for part in info.name.split(".")):
             continue
         names.append(info.name)
-    return sorted(names, key=lambda n: (n.count(".") > package.count(".") + 0, n))
+    return sorted(names, key=lambda n: (n != package, n))  # the package first, then its modules
 
 
 def public_names(module_name: str) -> list[str]:
